@@ -1,0 +1,5 @@
+import sys
+
+from arforcing.cli import main
+
+sys.exit(main())

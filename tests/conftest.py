@@ -1,0 +1,25 @@
+import os
+from pathlib import Path
+
+import pytest
+
+# Offline by construction: no test may reach a model hub.
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+
+FIXTURES = Path(__file__).parent / "fixtures"
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _torch_threads():
+    # The CI machine has 2 (noisy) cores; one intra-op thread is faster and deterministic.
+    try:
+        import torch
+    except ImportError:  # pragma: no cover
+        return
+    torch.set_num_threads(1)
+
+
+@pytest.fixture
+def fixtures_dir() -> Path:
+    return FIXTURES
