@@ -1,0 +1,153 @@
+"""Cross-entropy-method planning with the world model in the loop (paper: Trajectory Planning).
+
+Per CEM iteration, for each of S planning samples: draw M candidate decision vectors from a
+diagonal Gaussian, turn them into per-step actions (a `Parameterization`), roll each candidate out
+R times with the world model (different diffusion noise), average the terminal cost of the R final
+frames, keep the E lowest-cost candidates and refit the Gaussian to them (mean, unbiased std as
+NWM). The plan is the final mean. All S x R x M rollouts of an iteration go through the rollout
+engine as one batch (optionally split into chunks of `max_batch` to bound memory).
+
+Paper / NWM defaults: M = 120 candidates, E = 5 elites, R = 3 repeats, horizon 8, 1 iteration.
+Randomness: one explicit torch.Generator drives the candidate draws and the rollouts, so a plan
+is a function of (inputs, config, generator state).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+
+from arforcing.planning.costs import PlanningCost
+from arforcing.planning.parameterization import Parameterization, PlanPrior
+
+# predict(x_cond (B, K, C, h, w), actions (B, N, 3), generator) -> latents (B, N, C, h, w)
+Predictor = Callable[[torch.Tensor, torch.Tensor, torch.Generator], torch.Tensor]
+
+
+@dataclass(frozen=True)
+class CEMConfig:
+    candidates: int = 120
+    elites: int = 5
+    repeats: int = 3
+    iters: int = 1
+    max_batch: int | None = None  # rollout chunk size (rows of the S*R*M batch); None = one batch
+
+    def __post_init__(self) -> None:
+        for field in ("candidates", "elites", "repeats", "iters"):
+            if getattr(self, field) < 1:
+                raise ValueError(f"CEM {field} must be >= 1, got {getattr(self, field)}")
+        if self.elites > self.candidates:
+            raise ValueError(f"CEM elites ({self.elites}) cannot exceed candidates ({self.candidates})")
+        if self.elites < 2 and self.iters > 1:
+            raise ValueError("CEM needs >= 2 elites to refit a std over several iterations")
+        if self.max_batch is not None and self.max_batch < 1:
+            raise ValueError(f"CEM max_batch must be >= 1, got {self.max_batch}")
+
+
+@dataclass
+class PlanResult:
+    """Outcome of `cem_plan` for S samples (all tensors on the planning device).
+
+    z (S, D) final decision; actions (S, N, 3); positions (S, N, 2) spacing units and yaw (S, N),
+    start frame; mean / std (S, D) final distribution; best_cost / elite_cost (iters, S): lowest
+    and mean elite cost per iteration; rollout_frames: predicted frames spent (throughput).
+    """
+
+    z: torch.Tensor
+    actions: torch.Tensor
+    positions: torch.Tensor
+    yaw: torch.Tensor
+    mean: torch.Tensor
+    std: torch.Tensor
+    best_cost: torch.Tensor
+    elite_cost: torch.Tensor
+    rollout_frames: int
+
+
+def _expand(x: torch.Tensor, repeats: int, m: int) -> torch.Tensor:
+    """(S, ...) -> (S*repeats*m, ...) in (s, r, m) order."""
+    s = x.shape[0]
+    return x[:, None, None].expand(s, repeats, m, *x.shape[1:]).reshape(s * repeats * m, *x.shape[1:])
+
+
+def score_candidates(
+    predict: Predictor,
+    cost: PlanningCost,
+    x_cond: torch.Tensor,
+    goal: torch.Tensor,
+    actions: torch.Tensor,
+    repeats: int,
+    generator: torch.Generator,
+    max_batch: int | None = None,
+) -> torch.Tensor:
+    """Mean terminal cost of candidate action sequences over `repeats` stochastic rollouts.
+
+    x_cond (S, K, C, h, w) context latents; goal (S, ...) prepared by the cost; actions (S, M, N, 3)
+    -> cost (S, M). The S*R*M rollouts form one batch (or chunks of `max_batch` rows).
+    """
+    s, m = actions.shape[:2]
+    if x_cond.shape[0] != s or goal.shape[0] != s:
+        raise ValueError(f"score_candidates: {s} samples of actions but x_cond {x_cond.shape[0]}, goal {goal.shape[0]}")
+    flat_actions = actions[:, None].expand(s, repeats, *actions.shape[1:]).reshape(-1, *actions.shape[2:])
+    flat_cond = _expand(x_cond, repeats, m)
+    flat_goal = _expand(goal, repeats, m)
+    step = max_batch or flat_actions.shape[0]
+    costs = []
+    for i in range(0, flat_actions.shape[0], step):
+        pred = predict(flat_cond[i : i + step], flat_actions[i : i + step], generator)
+        costs.append(cost(pred[:, -1], flat_goal[i : i + step]))
+    return torch.cat(costs).reshape(s, repeats, m).mean(dim=1)
+
+
+def cem_plan(
+    predict: Predictor,
+    cost: PlanningCost,
+    param: Parameterization,
+    x_cond: torch.Tensor,
+    goal: torch.Tensor,
+    config: CEMConfig,
+    generator: torch.Generator,
+    prior: PlanPrior | None = None,
+    mean: torch.Tensor | None = None,
+    std: torch.Tensor | None = None,
+) -> PlanResult:
+    """Plan `param.horizon` steps from context x_cond (S, K, C, h, w) towards `goal` (S, ...).
+
+    The initial distribution is `mean`/`std` ((D,) or (S, D)) if given, else `param.initial(prior)`.
+    `goal` must already be prepared with `cost.goal_from_latent` / `goal_from_image`.
+    """
+    s, device = x_cond.shape[0], x_cond.device
+    if mean is None or std is None:
+        if prior is None:
+            raise ValueError("cem_plan needs a prior or an explicit mean and std")
+        mean, std = param.initial(prior)
+    mu = mean.to(device, torch.float32).expand(s, param.dim).clone()
+    sigma = std.to(device, torch.float32).expand(s, param.dim).clone()
+    best, elite_mean = [], []
+    m, e = config.candidates, config.elites
+    for _ in range(config.iters):
+        eps = torch.randn((s, m, param.dim), generator=generator, device=generator.device).to(device)
+        z = mu[:, None] + sigma[:, None] * eps  # (S, M, D)
+        actions = param.actions(z.reshape(s * m, -1)).reshape(s, m, param.horizon, 3)
+        c = score_candidates(predict, cost, x_cond, goal, actions, config.repeats, generator, config.max_batch)
+        order = torch.argsort(c, dim=1, stable=True)[:, :e]
+        elites = torch.gather(z, 1, order[..., None].expand(-1, -1, param.dim))
+        mu = elites.mean(dim=1)
+        sigma = elites.std(dim=1) if e > 1 else sigma
+        elite_cost = torch.gather(c, 1, order)
+        best.append(elite_cost[:, 0])
+        elite_mean.append(elite_cost.mean(dim=1))
+    positions, yaw = param.poses(mu)
+    return PlanResult(
+        z=mu,
+        actions=param.actions(mu),
+        positions=positions,
+        yaw=yaw,
+        mean=mu,
+        std=sigma,
+        best_cost=torch.stack(best),
+        elite_cost=torch.stack(elite_mean),
+        rollout_frames=config.iters * s * config.repeats * m * param.horizon,
+    )

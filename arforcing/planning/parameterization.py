@@ -1,0 +1,217 @@
+"""Action-sequence parameterisations searched by the planner.
+
+A parameterisation maps a flat decision vector z (B, D) -- what CEM samples -- to
+  * `actions(z) -> (B, N, 3)`: the per-step conditioning fed to the world model's rollout, and
+  * `poses(z) -> positions (B, N, 2), yaw (B, N)`: the N future poses the plan implies, in the
+    frame of the robot at planning time, positions in spacing units (what ATE/RPE compare).
+
+Two are provided:
+
+`NWMParameterization` (D = 3) reproduces NWM's planner (tests/fixtures/REFERENCE_README.md
+section 4, `plan.*`): z = (x, y, yaw) where (x, y) is one min-max normalised per-step
+displacement repeated for all N steps and yaw is a turn in units of pi applied on the last step.
+The per-step yaw conditioning is the heading change of the unnormalised displacement (non-zero on
+the first step only) plus z_yaw * pi on the last step; the implied positions are the cumulative sum
+of the unnormalised displacements in the start frame (NWM's `get_action_torch`), the final yaw the
+sum of the yaw deltas. NWM multiplies the last-step yaw by pi a second time in its final rollout
+(its CEM refits the mean to the already-scaled radians); here the CEM distribution lives in z
+space, so pi is applied exactly once, in candidates and in the final plan alike.
+
+`PerStepParameterization` (D = 3N) searches N free per-step actions in the training convention
+of `arforcing.data.actions.step_actions`: action k = pose k in the frame of pose k-1, xy divided
+by the spacing and min-max normalised, yaw the heading change in radians. Its poses are the SE(2)
+composition of the steps.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import torch
+
+# NWM's per-dataset CEM initialisation (config/data_hyperparams_plan.yaml in NWM): mean and std of
+# the 3-D sample (normalised per-step x, y; last-step yaw / pi). HuRoN is stored as "sacson".
+NWM_PLAN_PRIORS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
+    "recon": ((-0.1, 0.0, 0.0), (0.02, 0.1, 0.1)),
+    "tartan_drive": ((0.5, 0.0, 0.0), (0.07, 0.1, 0.1)),
+    "scand": ((-0.25, 0.0, 0.0), (0.04, 0.1, 0.1)),
+    "sacson": ((-0.33, 0.0, 0.0), (0.03, 0.1, 0.1)),
+}
+
+
+@dataclass(frozen=True)
+class PlanPrior:
+    """Initial CEM distribution in NWM's 3-D sample space (x, y normalised per step; yaw / pi)."""
+
+    mean: tuple[float, float, float]
+    std: tuple[float, float, float]
+    source: str = "nwm"
+
+    def __post_init__(self) -> None:
+        if len(self.mean) != 3 or len(self.std) != 3:
+            raise ValueError(f"plan prior needs 3 means and 3 stds, got {self.mean} / {self.std}")
+        if any(not (s >= 0 and math.isfinite(s)) for s in self.std):
+            raise ValueError(f"plan prior std must be finite and >= 0, got {self.std}")
+
+
+def plan_prior(
+    dataset: str,
+    action_min: tuple[float, float] = (-2.5, -4.0),
+    action_max: tuple[float, float] = (5.0, 4.0),
+) -> PlanPrior:
+    """NWM's prior for the four datasets it tuned; otherwise one spacing unit forward per step.
+
+    One spacing unit per frame is the average step of every dataset by construction of the
+    spacing normalisation, so it is the natural default for new datasets (e.g. the embedded world).
+    The fallback std (0.04 normalised in x, 0.1 in y and yaw) is the middle of NWM's values.
+    """
+    if dataset in NWM_PLAN_PRIORS:
+        mean, std = NWM_PLAN_PRIORS[dataset]
+        return PlanPrior(mean, std, source=f"nwm:{dataset}")
+    x_unit = 2.0 * (1.0 - action_min[0]) / (action_max[0] - action_min[0]) - 1.0
+    y_zero = 2.0 * (0.0 - action_min[1]) / (action_max[1] - action_min[1]) - 1.0
+    return PlanPrior((x_unit, y_zero, 0.0), (0.04, 0.1, 0.1), source="default:unit-step-forward")
+
+
+def unnormalize_xy(xy: torch.Tensor, action_min, action_max) -> torch.Tensor:
+    """Inverse of the min-max map to [-1, 1]: (..., 2) normalised -> spacing units."""
+    lo = torch.as_tensor(action_min, dtype=xy.dtype, device=xy.device)
+    hi = torch.as_tensor(action_max, dtype=xy.dtype, device=xy.device)
+    return (xy + 1.0) * 0.5 * (hi - lo) + lo
+
+
+def integrate_steps(steps_xy: torch.Tensor, steps_yaw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Compose SE(2) steps given in the previous pose's frame.
+
+    steps_xy (B, N, 2) spacing units, steps_yaw (B, N) radians -> positions (B, N, 2), yaw (B, N)
+    in the start frame (yaw not wrapped, so a total turn stays readable).
+    """
+    positions, yaws = [], []
+    pos = torch.zeros_like(steps_xy[:, 0])
+    yaw = torch.zeros_like(steps_yaw[:, 0])
+    for k in range(steps_xy.shape[1]):
+        c, s = torch.cos(yaw), torch.sin(yaw)
+        dx, dy = steps_xy[:, k, 0], steps_xy[:, k, 1]
+        pos = pos + torch.stack((c * dx - s * dy, s * dx + c * dy), dim=-1)
+        yaw = yaw + steps_yaw[:, k]
+        positions.append(pos)
+        yaws.append(yaw)
+    return torch.stack(positions, 1), torch.stack(yaws, 1)
+
+
+def compose_poses(
+    base_pos: torch.Tensor, base_yaw: torch.Tensor, local_pos: torch.Tensor, local_yaw: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Express poses given in the frame of `base` in base's parent frame.
+
+    base_pos (B, 2), base_yaw (B,), local_pos (B, N, 2), local_yaw (B, N) -> (B, N, 2), (B, N).
+    """
+    c, s = torch.cos(base_yaw)[:, None], torch.sin(base_yaw)[:, None]
+    x, y = local_pos[..., 0], local_pos[..., 1]
+    pos = base_pos[:, None] + torch.stack((c * x - s * y, s * x + c * y), dim=-1)
+    return pos, base_yaw[:, None] + local_yaw
+
+
+class Parameterization(ABC):
+    """Decision vector z (B, D) <-> per-step model actions and implied poses (see module doc)."""
+
+    name: str
+
+    def __init__(self, horizon: int, action_min=(-2.5, -4.0), action_max=(5.0, 4.0)) -> None:
+        if horizon < 1:
+            raise ValueError(f"planning horizon must be >= 1 step, got {horizon}")
+        self.horizon = int(horizon)
+        self.action_min = tuple(float(v) for v in action_min)
+        self.action_max = tuple(float(v) for v in action_max)
+
+    @property
+    @abstractmethod
+    def dim(self) -> int:
+        """Size D of the decision vector."""
+
+    @abstractmethod
+    def initial(self, prior: PlanPrior) -> tuple[torch.Tensor, torch.Tensor]:
+        """Initial CEM mean and std, each (D,) float32."""
+
+    @abstractmethod
+    def actions(self, z: torch.Tensor) -> torch.Tensor:
+        """z (B, D) -> per-step rollout conditioning (B, N, 3)."""
+
+    @abstractmethod
+    def poses(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """z (B, D) -> positions (B, N, 2) in spacing units and yaw (B, N), start frame."""
+
+    def _check(self, z: torch.Tensor) -> None:
+        if z.ndim != 2 or z.shape[1] != self.dim:
+            raise ValueError(f"{self.name}: decision vectors must be (B, {self.dim}), got {tuple(z.shape)}")
+
+
+class NWMParameterization(Parameterization):
+    """NWM's 3-D straight-line plan: constant per-step displacement, turn on the last step."""
+
+    name = "nwm"
+
+    @property
+    def dim(self) -> int:
+        return 3
+
+    def initial(self, prior: PlanPrior) -> tuple[torch.Tensor, torch.Tensor]:
+        return torch.tensor(prior.mean, dtype=torch.float32), torch.tensor(prior.std, dtype=torch.float32)
+
+    def _deltas(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        self._check(z)
+        xy = z[:, None, :2].expand(-1, self.horizon, -1)
+        unnorm = unnormalize_xy(xy, self.action_min, self.action_max)
+        heading = torch.atan2(unnorm[..., 1], unnorm[..., 0])
+        # Heading change per step relative to the start heading 0 (NWM's calculate_delta_yaw).
+        yaw = heading - torch.cat((torch.zeros_like(heading[:, :1]), heading[:, :-1]), dim=1)
+        last_turn = torch.zeros_like(yaw)
+        last_turn[:, -1] = z[:, 2] * math.pi  # pi applied once (see module doc)
+        return xy, unnorm, yaw + last_turn
+
+    def actions(self, z: torch.Tensor) -> torch.Tensor:
+        xy, _, yaw = self._deltas(z)
+        return torch.cat((xy, yaw[..., None]), dim=-1)
+
+    def poses(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        _, unnorm, yaw = self._deltas(z)
+        return unnorm.cumsum(dim=1), yaw.cumsum(dim=1)
+
+
+class PerStepParameterization(Parameterization):
+    """N free per-step actions (normalised xy of pose k in frame k-1, yaw change in radians)."""
+
+    name = "per_step"
+
+    @property
+    def dim(self) -> int:
+        return 3 * self.horizon
+
+    def initial(self, prior: PlanPrior) -> tuple[torch.Tensor, torch.Tensor]:
+        # Same per-step speed prior as NWM's; the total turn spread sqrt(N) * s matches NWM's single
+        # last-step turn of std prior.std[2] * pi.
+        yaw_std = prior.std[2] * math.pi / math.sqrt(self.horizon)
+        mean = torch.tensor([prior.mean[0], prior.mean[1], 0.0], dtype=torch.float32).repeat(self.horizon)
+        std = torch.tensor([prior.std[0], prior.std[1], yaw_std], dtype=torch.float32).repeat(self.horizon)
+        return mean, std
+
+    def actions(self, z: torch.Tensor) -> torch.Tensor:
+        self._check(z)
+        return z.reshape(z.shape[0], self.horizon, 3)
+
+    def poses(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        a = self.actions(z)
+        steps_xy = unnormalize_xy(a[..., :2], self.action_min, self.action_max)
+        return integrate_steps(steps_xy, a[..., 2])
+
+
+PARAMETERIZATIONS = {"nwm": NWMParameterization, "per_step": PerStepParameterization}
+
+
+def get_parameterization(name: str, horizon: int, action_min=(-2.5, -4.0), action_max=(5.0, 4.0)) -> Parameterization:
+    """Build a parameterisation by name (`nwm` or `per_step`)."""
+    if name not in PARAMETERIZATIONS:
+        raise ValueError(f"unknown parameterisation {name!r}; expected one of {sorted(PARAMETERIZATIONS)}")
+    return PARAMETERIZATIONS[name](horizon, action_min, action_max)
