@@ -16,8 +16,8 @@ from arforcing.planning.parameterization import (
     get_parameterization,
     integrate_steps,
     plan_prior,
-    unnormalize_xy,
 )
+from arforcing.data.actions import unnormalize_xy
 
 
 # ----------------------------------------------------------------------------- parameterisations

@@ -8,7 +8,7 @@ A parameterisation maps a flat decision vector z (B, D) -- what CEM samples -- t
 Two are provided:
 
 `NWMParameterization` (D = 3) reproduces NWM's planner (tests/fixtures/REFERENCE_README.md
-section 4, `plan.*`): z = (x, y, yaw) where (x, y) is one min-max normalised per-step
+section 4, `plan.*`; computed by `arforcing.data.actions.nwm_plan_deltas`): z = (x, y, yaw) where (x, y) is one min-max normalised per-step
 displacement repeated for all N steps and yaw is a turn in units of pi applied on the last step.
 The per-step yaw conditioning is the heading change of the unnormalised displacement (non-zero on
 the first step only) plus z_yaw * pi on the last step; the implied positions are the cumulative sum
@@ -30,6 +30,9 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
 import torch
+
+from arforcing.data.actions import normalize_xy, nwm_plan_deltas, unnormalize_xy
+from arforcing.data.registry import ACTION_MAX, ACTION_MIN, DatasetSpec
 
 # NWM's per-dataset CEM initialisation (config/data_hyperparams_plan.yaml in NWM): mean and std of
 # the 3-D sample (normalised per-step x, y; last-step yaw / pi). HuRoN is stored as "sacson".
@@ -56,11 +59,7 @@ class PlanPrior:
             raise ValueError(f"plan prior std must be finite and >= 0, got {self.std}")
 
 
-def plan_prior(
-    dataset: str,
-    action_min: tuple[float, float] = (-2.5, -4.0),
-    action_max: tuple[float, float] = (5.0, 4.0),
-) -> PlanPrior:
+def plan_prior(dataset: str, spec: DatasetSpec | None = None) -> PlanPrior:
     """NWM's prior for the four datasets it tuned; otherwise one spacing unit forward per step.
 
     One spacing unit per frame is the average step of every dataset by construction of the
@@ -70,16 +69,13 @@ def plan_prior(
     if dataset in NWM_PLAN_PRIORS:
         mean, std = NWM_PLAN_PRIORS[dataset]
         return PlanPrior(mean, std, source=f"nwm:{dataset}")
-    x_unit = 2.0 * (1.0 - action_min[0]) / (action_max[0] - action_min[0]) - 1.0
-    y_zero = 2.0 * (0.0 - action_min[1]) / (action_max[1] - action_min[1]) - 1.0
+    action_min, action_max = _bounds(spec)
+    x_unit, y_zero = (float(v) for v in normalize_xy([1.0, 0.0], action_min, action_max))
     return PlanPrior((x_unit, y_zero, 0.0), (0.04, 0.1, 0.1), source="default:unit-step-forward")
 
 
-def unnormalize_xy(xy: torch.Tensor, action_min, action_max) -> torch.Tensor:
-    """Inverse of the min-max map to [-1, 1]: (..., 2) normalised -> spacing units."""
-    lo = torch.as_tensor(action_min, dtype=xy.dtype, device=xy.device)
-    hi = torch.as_tensor(action_max, dtype=xy.dtype, device=xy.device)
-    return (xy + 1.0) * 0.5 * (hi - lo) + lo
+def _bounds(spec: DatasetSpec | None) -> tuple[tuple[float, float], tuple[float, float]]:
+    return (spec.action_min, spec.action_max) if spec is not None else (ACTION_MIN, ACTION_MAX)
 
 
 def integrate_steps(steps_xy: torch.Tensor, steps_yaw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -119,12 +115,12 @@ class Parameterization(ABC):
 
     name: str
 
-    def __init__(self, horizon: int, action_min=(-2.5, -4.0), action_max=(5.0, 4.0)) -> None:
+    def __init__(self, horizon: int, spec: DatasetSpec | None = None) -> None:
         if horizon < 1:
             raise ValueError(f"planning horizon must be >= 1 step, got {horizon}")
         self.horizon = int(horizon)
-        self.action_min = tuple(float(v) for v in action_min)
-        self.action_max = tuple(float(v) for v in action_max)
+        self.spec = spec  # action_min / action_max of the min-max map (NWM's defaults if None)
+        self.action_min, self.action_max = _bounds(spec)
 
     @property
     @abstractmethod
@@ -160,24 +156,14 @@ class NWMParameterization(Parameterization):
     def initial(self, prior: PlanPrior) -> tuple[torch.Tensor, torch.Tensor]:
         return torch.tensor(prior.mean, dtype=torch.float32), torch.tensor(prior.std, dtype=torch.float32)
 
-    def _deltas(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        self._check(z)
-        xy = z[:, None, :2].expand(-1, self.horizon, -1)
-        unnorm = unnormalize_xy(xy, self.action_min, self.action_max)
-        heading = torch.atan2(unnorm[..., 1], unnorm[..., 0])
-        # Heading change per step relative to the start heading 0 (NWM's calculate_delta_yaw).
-        yaw = heading - torch.cat((torch.zeros_like(heading[:, :1]), heading[:, :-1]), dim=1)
-        last_turn = torch.zeros_like(yaw)
-        last_turn[:, -1] = z[:, 2] * math.pi  # pi applied once (see module doc)
-        return xy, unnorm, yaw + last_turn
-
     def actions(self, z: torch.Tensor) -> torch.Tensor:
-        xy, _, yaw = self._deltas(z)
-        return torch.cat((xy, yaw[..., None]), dim=-1)
+        self._check(z)
+        return nwm_plan_deltas(z, self.horizon, self.spec)[0]  # pi applied once (see module doc)
 
     def poses(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        _, unnorm, yaw = self._deltas(z)
-        return unnorm.cumsum(dim=1), yaw.cumsum(dim=1)
+        self._check(z)
+        deltas, positions, _ = nwm_plan_deltas(z, self.horizon, self.spec)
+        return positions, deltas[..., 2].cumsum(dim=1)
 
 
 class PerStepParameterization(Parameterization):
@@ -210,8 +196,8 @@ class PerStepParameterization(Parameterization):
 PARAMETERIZATIONS = {"nwm": NWMParameterization, "per_step": PerStepParameterization}
 
 
-def get_parameterization(name: str, horizon: int, action_min=(-2.5, -4.0), action_max=(5.0, 4.0)) -> Parameterization:
+def get_parameterization(name: str, horizon: int, spec: DatasetSpec | None = None) -> Parameterization:
     """Build a parameterisation by name (`nwm` or `per_step`)."""
     if name not in PARAMETERIZATIONS:
         raise ValueError(f"unknown parameterisation {name!r}; expected one of {sorted(PARAMETERIZATIONS)}")
-    return PARAMETERIZATIONS[name](horizon, action_min, action_max)
+    return PARAMETERIZATIONS[name](horizon, spec)
