@@ -1,0 +1,335 @@
+"""`arforcing data check`: validate a whole dataset against the format and report every problem.
+
+Unlike the loaders (which stop at the first error), the check collects all problems in one pass:
+missing/extra frames, corrupt or truncated JPEGs, bad or missing `traj_data.pkl`, NaN/inf poses,
+pose/frame count mismatches, trajectories too short for any sample, split files naming missing
+trajectories, eval index entries outside their trajectory, and an unknown dataset name.
+
+Problems have a severity: errors make the check fail; warnings (e.g. step length far from the
+registered spacing, no split files yet) do not. With `skip_bad`, per-trajectory and per-entry
+errors become "skipped" (they would be dropped by a loader run with the same flag) and are
+counted in the summary instead of failing the check.
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable
+
+import numpy as np
+
+from arforcing.data.format import (
+    EVAL_KINDS,
+    TRAJ_DATA,
+    DataFormatError,
+    DatasetPaths,
+    frame_indices,
+    read_eval_index,
+    read_split,
+    read_traj_data,
+    verify_jpeg,
+)
+from arforcing.data.registry import DatasetSpec, UnknownDatasetError, aliases_of, get_dataset
+
+SPLITS = ("train", "test")
+SPACING_WARN_RATIO = 2.0  # warn when the median step is more than 2x off the registered spacing
+
+
+@dataclass
+class Problem:
+    kind: str  # missing_frame, corrupt_jpeg, traj_data, length_mismatch, too_short, split, eval_index, dataset, spacing
+    where: str  # file, directory or "index entry" the problem is about
+    message: str
+    trajectory: str | None = None
+    severity: str = "error"  # "error" | "warning"
+    skippable: bool = True  # can a loader drop the trajectory / entry instead of failing?
+    skipped: bool = False
+
+    def __str__(self) -> str:
+        tag = "skipped" if self.skipped else self.severity
+        return f"[{tag}] {self.kind}: {self.where}: {self.message}"
+
+
+@dataclass
+class SplitSummary:
+    name: str
+    listed: int = 0
+    usable_trajectories: int = 0
+    frames: int = 0
+    usable_samples: int = 0
+
+
+@dataclass
+class CheckReport:
+    dataset: str
+    spec: DatasetSpec | None
+    paths: DatasetPaths
+    context_size: int
+    horizon: int
+    trajectories: int = 0
+    good_trajectories: int = 0
+    frames: int = 0
+    median_step: float | None = None
+    mean_step: float | None = None
+    splits: dict[str, SplitSummary] = field(default_factory=dict)
+    eval_indices: dict[str, tuple[int, int]] = field(default_factory=dict)  # kind -> (entries, bad)
+    problems: list[Problem] = field(default_factory=list)
+
+    @property
+    def errors(self) -> list[Problem]:
+        return [p for p in self.problems if p.severity == "error" and not p.skipped]
+
+    @property
+    def ok(self) -> bool:
+        return not self.errors
+
+    def format(self) -> str:
+        """Human-readable summary (what `arforcing data check` prints)."""
+        p = self.paths
+        lines = [
+            f"dataset {self.dataset!r}: data {p.data_dir}, splits {p.splits_dir}",
+            f"trajectories: {self.trajectories} found, {self.good_trajectories} valid; frames: {self.frames}",
+            f"samples need {self.context_size} context frame(s) + {self.horizon} future frame(s)",
+        ]
+        for s in self.splits.values():
+            lines.append(
+                f"split {s.name}: {s.listed} listed, {s.usable_trajectories} usable, {s.frames} frames, "
+                f"{s.usable_samples} usable samples"
+            )
+        for kind, (n, bad) in self.eval_indices.items():
+            lines.append(f"eval index {kind}: {n} entries, {bad} bad")
+        if self.median_step is not None:
+            spacing = f"{self.spec.metric_waypoint_spacing:g} m" if self.spec else "unknown (dataset not registered)"
+            ratio = f" (median/spacing = {self.median_step / self.spec.metric_waypoint_spacing:.2f})" if self.spec else ""
+            lines.append(
+                f"step length: median {self.median_step:.4g} m, mean {self.mean_step:.4g} m; "
+                f"registered metric_waypoint_spacing {spacing}{ratio}"
+            )
+        skipped = [q for q in self.problems if q.skipped]
+        n_traj = len({q.trajectory for q in skipped if q.kind not in ("split", "eval_index")})
+        n_split = sum(q.kind == "split" for q in skipped)
+        n_index = sum(q.kind == "eval_index" for q in skipped)
+        if skipped:
+            lines.append(
+                f"skipped (--skip-bad): {n_traj} trajectories, {n_split} split entries, {n_index} eval index entries"
+            )
+        n_err = len(self.errors)
+        n_warn = sum(1 for q in self.problems if q.severity == "warning")
+        lines.append(f"problems: {n_err} error(s), {n_warn} warning(s), {sum(q.skipped for q in self.problems)} skipped")
+        lines.extend(f"  {q}" for q in self.problems)
+        lines.append("OK" if self.ok else "FAILED")
+        return "\n".join(lines)
+
+
+def _first_existing(base: Path, names: Iterable[str]) -> str | None:
+    for n in names:
+        if (base / n).is_dir():
+            return n
+    return None
+
+
+def resolve_paths(root: str | os.PathLike, dataset: str, splits: str | os.PathLike | None, spec: DatasetSpec | None) -> DatasetPaths:
+    """DatasetPaths whose data and split folders exist under any of the dataset's names.
+
+    NWM's checkout names some folders differently (TartanDrive's splits are `tartan`), so the
+    given name, the canonical name and the aliases are tried in that order.
+    """
+    names = [dataset] + ([spec.name] + aliases_of(spec.name) if spec else [])
+    names = list(dict.fromkeys(names))
+    probe = DatasetPaths(root, dataset, splits)
+    data_name = _first_existing(probe.root, names) or dataset
+    split_name = _first_existing(probe.splits_root, names) or data_name
+    return DatasetPaths(root, data_name, splits, split_name=split_name)
+
+
+def _span(indices: list[int]) -> str:
+    return f"{indices[0]}.jpg" if len(indices) == 1 else f"{indices[0]}.jpg..{indices[-1]}.jpg"
+
+
+def _check_frames(
+    traj_dir: Path, name: str, n_poses: int | None, decode: bool, pool: ThreadPoolExecutor | None
+) -> tuple[list[Problem], int]:
+    """Problems with the frame files of one trajectory, and how many frame files it has."""
+    out: list[Problem] = []
+    found = frame_indices(traj_dir)
+    if n_poses is not None:
+        present = set(found)
+        missing = [i for i in range(n_poses) if i not in present]
+        for i in missing:
+            out.append(Problem("missing_frame", str(traj_dir / f"{i}.jpg"), f"frame missing ({TRAJ_DATA} has {n_poses} poses, so 0.jpg..{n_poses - 1}.jpg are expected)", name))
+        extra = [i for i in found if i >= n_poses]
+        if extra:
+            out.append(
+                Problem("length_mismatch", str(traj_dir), f"{len(found)} frames but {TRAJ_DATA} has {n_poses} poses "
+                        f"(no pose for {_span(extra)}); expected one pose per frame", name)
+            )
+    elif found and found[-1] + 1 != len(found):
+        gaps = sorted(set(range(found[-1] + 1)) - set(found))
+        out.extend(Problem("missing_frame", str(traj_dir / f"{i}.jpg"), "frame missing (gap in numbering)", name) for i in gaps)
+    if decode and found:
+        def verify(i: int) -> Problem | None:
+            try:
+                verify_jpeg(traj_dir / f"{i}.jpg")
+            except (DataFormatError, FileNotFoundError) as err:
+                return Problem("corrupt_jpeg", str(traj_dir / f"{i}.jpg"), str(err).split(": ", 1)[-1], name)
+            return None
+
+        results = pool.map(verify, found) if pool else map(verify, found)
+        out.extend(p for p in results if p is not None)
+    return out, len(found)
+
+
+def check_dataset(
+    root: str | os.PathLike,
+    dataset: str,
+    splits: str | os.PathLike | None = None,
+    *,
+    context_size: int = 4,
+    horizon: int = 1,
+    skip_bad: bool = False,
+    decode: bool = True,
+    workers: int = 0,
+    progress: Callable[[Iterable], Iterable] | None = None,
+) -> CheckReport:
+    """Validate one dataset and return a `CheckReport` listing every problem found.
+
+    A usable sample needs `context_size` frames up to the current one and `horizon` frames after
+    it, so a trajectory of T frames gives max(0, T - context_size - horizon + 1) samples.
+    `decode=False` skips decoding every JPEG (much faster; corrupt files are then not detected).
+    """
+    if context_size < 1 or horizon < 0:
+        raise ValueError(f"context_size must be >= 1 and horizon >= 0, got {context_size}, {horizon}")
+    problems: list[Problem] = []
+    try:
+        spec = get_dataset(dataset, root=root)
+    except UnknownDatasetError as err:
+        spec = None
+        problems.append(Problem("dataset", dataset, str(err), skippable=False))
+    except ValueError as err:  # a broken datasets.yaml
+        spec = None
+        problems.append(Problem("dataset", str(Path(root) / "datasets.yaml"), str(err), skippable=False))
+    paths = resolve_paths(root, dataset, splits, spec)
+    report = CheckReport(dataset, spec, paths, context_size, horizon, problems=problems)
+    if not paths.data_dir.is_dir():
+        problems.append(Problem("dataset", str(paths.data_dir), "dataset directory does not exist", skippable=False))
+        return _finish(report, skip_bad)
+
+    lengths: dict[str, int] = {}  # valid trajectories only
+    steps: list[np.ndarray] = []
+    names = paths.trajectory_names()
+    report.trajectories = len(names)
+    min_len = context_size + horizon
+    pool = ThreadPoolExecutor(max_workers=workers) if workers > 0 else None
+    try:
+        for name in progress(names) if progress else names:
+            traj_dir = paths.traj_dir(name)
+            n_problems = len(problems)
+            n_poses = None
+            try:
+                position, _ = read_traj_data(traj_dir / TRAJ_DATA)
+                n_poses = len(position)
+            except (DataFormatError, FileNotFoundError) as err:
+                problems.append(Problem("traj_data", str(traj_dir / TRAJ_DATA), str(err).split(": ", 1)[-1], name))
+            frame_problems, n_found = _check_frames(traj_dir, name, n_poses, decode, pool)
+            problems.extend(frame_problems)
+            report.frames += n_found
+            if n_poses is not None and n_poses < min_len:
+                problems.append(
+                    Problem("too_short", str(traj_dir), f"{n_poses} frames, a sample needs at least {min_len} "
+                            f"({context_size} context + {horizon} future)", name)
+                )
+            if len(problems) == n_problems:
+                lengths[name] = n_poses  # type: ignore[assignment]
+                steps.append(np.linalg.norm(np.diff(position, axis=0), axis=1))
+    finally:
+        if pool:
+            pool.shutdown()
+    report.good_trajectories = len(lengths)
+    if steps:
+        all_steps = np.concatenate(steps)
+        if all_steps.size:
+            report.median_step, report.mean_step = float(np.median(all_steps)), float(all_steps.mean())
+            if spec is not None:
+                ratio = report.median_step / spec.metric_waypoint_spacing
+                if not 1 / SPACING_WARN_RATIO <= ratio <= SPACING_WARN_RATIO:
+                    problems.append(
+                        Problem("spacing", str(paths.data_dir), f"median step {report.median_step:.4g} m is {ratio:.2f}x "
+                                f"the registered metric_waypoint_spacing {spec.metric_waypoint_spacing:g} m; "
+                                "wrong dataset name or units?", severity="warning", skippable=False)
+                    )
+
+    all_names = set(names)
+    split_members: dict[str, list[str]] = {}
+    for split in SPLITS:
+        split_file = paths.split_file(split)
+        summary = report.splits.setdefault(split, SplitSummary(split))
+        try:
+            listed = read_split(split_file)
+        except FileNotFoundError:
+            problems.append(Problem("split", str(split_file), "no split file (write one with `arforcing data split`)",
+                                    severity="warning", skippable=False))
+            continue
+        except DataFormatError as err:
+            problems.append(Problem("split", str(split_file), str(err).split(": ", 1)[-1], skippable=False))
+            continue
+        split_members[split] = listed
+        summary.listed = len(listed)
+        for n in listed:
+            if n not in all_names:
+                problems.append(Problem("split", str(split_file), f"names trajectory {n!r}, but {paths.traj_dir(n)} does not exist", n))
+            elif n in lengths:
+                summary.usable_trajectories += 1
+                summary.frames += lengths[n]
+                summary.usable_samples += max(0, lengths[n] - min_len + 1)
+    if "train" in split_members and "test" in split_members:
+        both = sorted(set(split_members["train"]) & set(split_members["test"]))
+        if both:
+            problems.append(Problem("split", str(paths.splits_dir), f"{len(both)} trajectories in both train and test "
+                                    f"(e.g. {both[0]!r})", severity="warning", skippable=False))
+
+    for kind in EVAL_KINDS:
+        index_file = paths.eval_index("test", kind)
+        if not index_file.is_file():
+            continue
+        try:
+            entries = read_eval_index(index_file)
+        except DataFormatError as err:
+            problems.append(Problem("eval_index", str(index_file), str(err).split(": ", 1)[-1], skippable=False))
+            continue
+        bad = 0
+        for i, e in enumerate(entries):
+            msg = _entry_problem(e, lengths, all_names, context_size)
+            if msg:
+                bad += 1
+                problems.append(Problem("eval_index", f"{index_file} entry {i} {tuple(e)}", msg, None))
+        report.eval_indices[kind] = (len(entries), bad)
+    return _finish(report, skip_bad)
+
+
+def _entry_problem(e, lengths: dict[str, int], all_names: set[str], context_size: int) -> str | None:
+    if e.traj_name not in all_names:
+        return f"trajectory {e.traj_name!r} does not exist"
+    if e.traj_name not in lengths:
+        return f"trajectory {e.traj_name!r} is invalid (see its problems)"
+    t = lengths[e.traj_name]
+    if e.min_goal > e.max_goal:
+        return f"min_goal {e.min_goal} > max_goal {e.max_goal}"
+    if e.curr_time - context_size + 1 < 0:
+        return f"curr_time {e.curr_time} leaves no room for {context_size} context frames (needs >= {context_size - 1})"
+    if e.curr_time > t - 1 or e.curr_time + e.max_goal > t - 1:
+        return (f"points past the trajectory's end: curr_time {e.curr_time} + max_goal {e.max_goal} = "
+                f"{e.curr_time + e.max_goal}, but the trajectory has frames 0..{t - 1}")
+    if e.curr_time + e.min_goal < 0:
+        return f"curr_time {e.curr_time} + min_goal {e.min_goal} is before the trajectory's start"
+    return None
+
+
+def _finish(report: CheckReport, skip_bad: bool) -> CheckReport:
+    if skip_bad:
+        for p in report.problems:
+            if p.severity == "error" and p.skippable:
+                p.skipped = True
+    return report

@@ -1,0 +1,82 @@
+"""`arforcing data split`: reproducible train/test splits (GNM's own splitter is unseeded).
+
+The trajectory names are sorted before shuffling with `numpy.random.default_rng(seed)`, so the
+same seed gives the same split on any machine and file system (directory listing order varies).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from arforcing.data.format import DataFormatError, DatasetPaths, load_trajectory, write_split
+from arforcing.data.registry import get_dataset
+
+
+def make_splits(names: Sequence[str], test_fraction: float, seed: int) -> tuple[list[str], list[str]]:
+    """Split `names` into (train, test), each sorted; test gets round(test_fraction * N) names.
+
+    With 0 < test_fraction < 1 and at least two names, both splits get at least one name.
+    """
+    if not 0 <= test_fraction <= 1:
+        raise ValueError(f"test fraction must be in [0, 1], got {test_fraction}")
+    names = sorted(names)
+    if len(set(names)) != len(names):
+        raise ValueError("duplicate trajectory names")
+    n = len(names)
+    n_test = int(round(test_fraction * n))
+    if 0 < test_fraction < 1 and n >= 2:
+        n_test = min(max(n_test, 1), n - 1)
+    perm = np.random.default_rng(seed).permutation(n)
+    test = sorted(names[i] for i in perm[:n_test])
+    train = sorted(names[i] for i in perm[n_test:])
+    return train, test
+
+
+def split_dataset(
+    root: str | os.PathLike,
+    dataset: str,
+    test_fraction: float,
+    seed: int,
+    splits: str | os.PathLike | None = None,
+    *,
+    skip_bad: bool = False,
+    overwrite: bool = False,
+    log: Callable[[str], None] = lambda msg: print(msg, file=sys.stderr),
+) -> tuple[list[str], list[str], list[Path]]:
+    """Write `<splits>/<dataset>/{train,test}/traj_names.txt` for the trajectories under ROOT/<dataset>.
+
+    Every trajectory is validated first (poses and frame files; `data check` also decodes the
+    JPEGs). An invalid one is an error listing all of them, unless `skip_bad`, which leaves them
+    out of both splits and logs how many were skipped. Existing split files are only replaced with
+    `overwrite=True`. Returns (train, test, written files).
+    """
+    spec = get_dataset(dataset, root=root)  # unknown name -> error listing the known ones
+    paths = DatasetPaths(root, dataset if (Path(root) / dataset).is_dir() else spec.name, splits)
+    targets = [paths.split_file("train"), paths.split_file("test")]
+    existing = [str(t) for t in targets if t.exists()]
+    if existing and not overwrite:
+        raise FileExistsError(f"split files already exist: {', '.join(existing)} (pass --force to replace them)")
+    good, bad = [], []
+    for name in paths.trajectory_names():
+        try:
+            load_trajectory(paths.traj_dir(name))
+            good.append(name)
+        except (DataFormatError, FileNotFoundError) as err:
+            bad.append(f"{name}: {err}")
+    if bad and not skip_bad:
+        raise DataFormatError(
+            f"{len(bad)} invalid trajectories under {paths.data_dir} (fix them or pass --skip-bad):\n  " + "\n  ".join(bad)
+        )
+    if bad:
+        log(f"skipped {len(bad)} invalid trajectories (--skip-bad):\n  " + "\n  ".join(bad))
+    if not good:
+        raise DataFormatError(f"{paths.data_dir}: no valid trajectories to split")
+    train, test = make_splits(good, test_fraction, seed)
+    write_split(targets[0], train)
+    write_split(targets[1], test)
+    return train, test, targets
