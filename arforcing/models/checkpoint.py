@@ -1,0 +1,305 @@
+"""CDiT weights on disk: import NWM `.pth.tar` checkpoints; save/load our safetensors format.
+
+Our format is a directory:
+    config.json          {"format": "arforcing-cdit", "version": 1, "model": <registry name or null>,
+                          "kwargs": <CDiT constructor kwargs>, "ema_file": <file with EMA weights or null>,
+                          "metadata": {...}}
+    model.safetensors    the model weights
+    ema.safetensors      optional EMA weights
+Every file is written atomically and config.json last, so a directory with a config is complete.
+
+NWM checkpoints are `torch.save`d dicts `{"model", "ema", "opt", "args", "epoch", "train_steps"}`
+(keys possibly prefixed `module.` by DDP or `_orig_mod.` by torch.compile); NWM evaluates "ema".
+They are read with `torch.load(weights_only=True)` (argparse.Namespace allowed, it is a plain
+attribute bag); anything needing full unpickling requires `allow_unsafe_pickle=True`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pickle
+from pathlib import Path
+from typing import Any, Mapping
+
+import torch
+import torch.nn as nn
+from safetensors import safe_open
+from safetensors.torch import load_file, save_file
+
+from arforcing.models.cdit import CDiT, CDiTConfig
+from arforcing.models.registry import CDIT_SIZES, size_name
+from arforcing.utils.io import atomic_path, atomic_write_json
+
+FORMAT = "arforcing-cdit"
+VERSION = 1
+CONFIG_FILE, MODEL_FILE, EMA_FILE = "config.json", "model.safetensors", "ema.safetensors"
+_PREFIXES = ("module.", "_orig_mod.")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be read or used; the message names the file and the problem."""
+
+
+class CheckpointMismatchError(CheckpointError):
+    """Weights whose keys/shapes differ from the model; lists missing, unexpected, mis-shaped keys."""
+
+    def __init__(self, source: str, missing: list[str], unexpected: list[str], mis_shaped: list[str]):
+        self.missing, self.unexpected, self.mis_shaped = missing, unexpected, mis_shaped
+
+        def block(title: str, items: list[str], limit: int = 25) -> str:
+            more = f"\n    ... and {len(items) - limit} more" if len(items) > limit else ""
+            return f"\n  {title} ({len(items)}):" + "".join(f"\n    {k}" for k in items[:limit]) + more
+
+        parts = [block(t, i) for t, i in (("missing keys", missing), ("unexpected keys", unexpected),
+                                          ("mis-shaped keys (checkpoint vs model)", mis_shaped)) if i]
+        super().__init__(f"{source}: weights do not match the model:" + "".join(parts))
+
+
+# ----------------------------------------------------------------------------- state dicts
+def strip_prefixes(state_dict: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Drop leading `module.` (DDP) / `_orig_mod.` (torch.compile) prefixes, in any combination."""
+    out = {}
+    for key, value in state_dict.items():
+        while key.startswith(_PREFIXES):
+            key = key.split(".", 1)[1]
+        if key in out:
+            raise CheckpointError(f"key {key!r} appears twice after stripping {_PREFIXES} prefixes")
+        out[key] = value
+    return out
+
+
+def check_state_dict(model: nn.Module, state_dict: Mapping[str, torch.Tensor], source: str) -> None:
+    """Raise `CheckpointMismatchError` unless `state_dict` has exactly the model's keys and shapes."""
+    expected = {k: tuple(v.shape) for k, v in model.state_dict().items()}
+    got = {k: tuple(v.shape) for k, v in state_dict.items()}
+    missing = [k for k in expected if k not in got]
+    unexpected = [k for k in got if k not in expected]
+    mis_shaped = [f"{k}: {got[k]} vs {expected[k]}" for k in expected if k in got and got[k] != expected[k]]
+    if missing or unexpected or mis_shaped:
+        raise CheckpointMismatchError(source, missing, unexpected, mis_shaped)
+
+
+def build_with_weights(config: CDiTConfig, state_dict: Mapping[str, torch.Tensor], source: str,
+                       device: str | torch.device = "cpu") -> CDiT:
+    """A CDiT holding exactly `state_dict` (checked first). Built on the meta device and the
+    tensors assigned, so no time is spent on a random initialisation that is overwritten."""
+    with torch.device("meta"):
+        model = CDiT(**config.to_dict())
+    check_state_dict(model, state_dict, source)
+    model.load_state_dict(state_dict, strict=True, assign=True)
+    return model.to(device)
+
+
+# ----------------------------------------------------------------------------- NWM import
+def read_torch_checkpoint(path: str | Path, allow_unsafe_pickle: bool = False) -> Any:
+    """`torch.load` a file on CPU, with `weights_only=True` unless the caller opts in."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    try:
+        with torch.serialization.safe_globals([argparse.Namespace]):
+            try:  # mmap: a 12 GB NWM file (with optimizer state) is not read into memory
+                return torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+            except RuntimeError as err:
+                if "mmap" not in str(err):
+                    raise
+                return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as err:
+        if not allow_unsafe_pickle:
+            reason = str(err).strip().splitlines()[-1][:300]
+            raise CheckpointError(
+                f"{path}: cannot be loaded with torch.load(weights_only=True) ({reason}). It contains "
+                "Python objects that only full unpickling can rebuild, and unpickling can run arbitrary "
+                "code from the file. If you trust where it came from, pass allow_unsafe_pickle=True "
+                "(CLI: --trust-pickle)."
+            ) from err
+    return torch.load(path, map_location="cpu", weights_only=False)
+
+
+def _is_state_dict(obj: Any) -> bool:
+    return isinstance(obj, Mapping) and bool(obj) and all(isinstance(v, torch.Tensor) for v in obj.values())
+
+
+def nwm_weights(checkpoint: Any, which: str = "ema", source: str = "checkpoint") -> dict[str, torch.Tensor]:
+    """The `which` ("ema" | "model") state_dict of an NWM checkpoint dict, prefixes stripped.
+    A bare state_dict (all tensors) is accepted as is."""
+    if which not in ("ema", "model"):
+        raise ValueError(f"which must be 'ema' or 'model', got {which!r}")
+    if _is_state_dict(checkpoint):
+        return strip_prefixes(checkpoint)
+    if not isinstance(checkpoint, Mapping):
+        raise CheckpointError(f"{source}: expected a dict with 'model'/'ema' weights, got {type(checkpoint).__name__}")
+    if which not in checkpoint:
+        raise CheckpointError(f"{source}: no {which!r} weights; top-level keys: {sorted(map(str, checkpoint))}")
+    if not _is_state_dict(checkpoint[which]):
+        raise CheckpointError(f"{source}: {which!r} is not a state_dict of tensors")
+    return strip_prefixes(checkpoint[which])
+
+
+def _args_dict(args: Any) -> dict:
+    if isinstance(args, argparse.Namespace):
+        args = vars(args)
+    if not isinstance(args, Mapping):
+        return {}
+    out = dict(args)
+    for nested in ("config", "cfg"):  # a training config stored inside the args
+        if isinstance(out.get(nested), (Mapping, argparse.Namespace)):
+            out = {**_args_dict(out[nested]), **out}
+    return out
+
+
+def _required(state_dict: Mapping[str, torch.Tensor], key: str, source: str) -> tuple[int, ...]:
+    if key not in state_dict:
+        raise CheckpointError(f"{source}: cannot infer the CDiT config, key {key!r} is missing")
+    return tuple(state_dict[key].shape)
+
+
+def infer_config(state_dict: Mapping[str, torch.Tensor], args: Any = None, source: str = "checkpoint",
+                 num_heads: int | None = None) -> CDiTConfig:
+    """CDiT config of NWM weights: from the training `args` where present (`model` name,
+    `context_size`, `image_size` -> input_size = image_size // 8), the rest from tensor shapes.
+    Head count is not visible in shapes: it comes from `num_heads`, the registered name in
+    `args`, or the registered size with the same depth and width."""
+    hidden, in_channels, patch, _ = _required(state_dict, "x_embedder.proj.weight", source)
+    k_plus_1, n_patches, _ = _required(state_dict, "pos_embed", source)
+    depth = len({key.split(".")[1] for key in state_dict if key.startswith("blocks.")})
+    mlp_hidden = _required(state_dict, "blocks.0.mlp.fc1.weight", source)[0]
+    out_values = _required(state_dict, "final_layer.linear.weight", source)[0]
+    kw: dict[str, Any] = dict(
+        input_size=int(round(n_patches**0.5)) * patch, context_size=k_plus_1 - 1, patch_size=patch,
+        in_channels=in_channels, hidden_size=hidden, depth=depth, mlp_ratio=mlp_hidden / hidden,
+        learn_sigma=out_values == patch * patch * 2 * in_channels,
+        context_noise_embed=any(key.startswith("context_noise_embedder.") for key in state_dict),
+    )
+    args = _args_dict(args)
+    name = args.get("model")
+    if isinstance(name, str) and name in CDIT_SIZES:
+        kw.update(CDIT_SIZES[name])  # a disagreement with the shapes is reported by check_state_dict
+    for key in ("context_size", "in_channels", "learn_sigma"):
+        if isinstance(args.get(key), (int, bool)):
+            kw[key] = args[key]
+    if isinstance(args.get("image_size"), int):
+        kw["input_size"] = args["image_size"] // 8  # SD-VAE latents are 8x smaller than the images
+    if num_heads is not None:
+        kw["num_heads"] = num_heads
+    if "num_heads" not in kw:
+        arch = dict(depth=depth, hidden_size=hidden, patch_size=patch)
+        matches = [n for n, size in CDIT_SIZES.items() if all(size[k] == v for k, v in arch.items())]
+        if not matches:
+            raise CheckpointError(f"{source}: {arch} matches no registered size ({sorted(CDIT_SIZES)}); "
+                                  "the head count cannot be read from the weights, give num_heads")
+        kw["num_heads"] = CDIT_SIZES[matches[0]]["num_heads"]
+    return CDiTConfig.from_dict(kw, source=source)
+
+
+def load_nwm_checkpoint(path: str | Path, which: str = "ema", *, allow_unsafe_pickle: bool = False,
+                        num_heads: int | None = None, device: str | torch.device = "cpu"
+                        ) -> tuple[CDiT, CDiTConfig, dict]:
+    """Load an NWM checkpoint as a CDiT. Returns `(model, config, info)`; `info` holds the
+    source path, which weights were taken, and `train_steps` / `epoch` when recorded."""
+    ckpt = read_torch_checkpoint(path, allow_unsafe_pickle)
+    state_dict = nwm_weights(ckpt, which, source=str(path))
+    args = ckpt.get("args") if isinstance(ckpt, Mapping) and not _is_state_dict(ckpt) else None
+    config = infer_config(state_dict, args, source=str(path), num_heads=num_heads)
+    model = build_with_weights(config, state_dict, str(path), device)
+    info = {"source": str(Path(path).resolve()), "weights": which}
+    if isinstance(ckpt, Mapping):
+        for key in ("train_steps", "epoch"):
+            if isinstance(ckpt.get(key), int):
+                info[key] = ckpt[key]
+    return model, config, info
+
+
+# ----------------------------------------------------------------------------- our format
+def _tensors(obj: nn.Module | Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    state = obj.state_dict() if isinstance(obj, nn.Module) else obj
+    return {k: v.detach().to("cpu").contiguous() for k, v in strip_prefixes(state).items()}
+
+
+def save_model(path: str | Path, model: nn.Module | Mapping[str, torch.Tensor], config: CDiTConfig | None = None,
+               ema: nn.Module | Mapping[str, torch.Tensor] | None = None, *, ema_is_model: bool = False,
+               metadata: Mapping[str, Any] | None = None) -> Path:
+    """Write `path/` (created) with model.safetensors, ema.safetensors (if `ema`) and config.json.
+
+    config defaults to `model.config`. `ema_is_model=True` records that the model weights ARE
+    EMA weights (e.g. an NWM import of its EMA), so `load_model(which="ema")` reads them.
+    """
+    path = Path(path)
+    if config is None:
+        config = getattr(model, "config", None)
+        if not isinstance(config, CDiTConfig):
+            raise ValueError("save_model needs a CDiTConfig (the model has no .config)")
+    if ema is not None and ema_is_model:
+        raise ValueError("pass either ema weights or ema_is_model=True, not both")
+    path.mkdir(parents=True, exist_ok=True)
+    with torch.device("meta"):
+        template = CDiT(**config.to_dict())
+    for file, weights in ((MODEL_FILE, model), (EMA_FILE, ema)):
+        if weights is None:
+            continue
+        tensors = _tensors(weights)
+        check_state_dict(template, tensors, f"save_model({path / file})")
+        with atomic_path(path / file) as tmp:
+            save_file(tensors, str(tmp), metadata={"format": FORMAT})
+    if ema is None and (path / EMA_FILE).exists():
+        (path / EMA_FILE).unlink()  # a stale EMA from an earlier save must not be read back
+    ema_file = EMA_FILE if ema is not None else (MODEL_FILE if ema_is_model else None)
+    atomic_write_json(path / CONFIG_FILE, {
+        "format": FORMAT, "version": VERSION, "model": size_name(config), "kwargs": config.to_dict(),
+        "ema_file": ema_file, "metadata": dict(metadata or {}),
+    })
+    return path
+
+
+def _model_dir(path: str | Path) -> Path:
+    path = Path(path)
+    if path.is_file() and path.name in (CONFIG_FILE, MODEL_FILE, EMA_FILE):
+        path = path.parent
+    if not (path / CONFIG_FILE).is_file():
+        raise FileNotFoundError(f"{path}: not an arforcing model directory (no {CONFIG_FILE})")
+    return path
+
+
+def read_model_config(path: str | Path) -> tuple[CDiTConfig, dict]:
+    """`(config, raw config.json dict)` of a model directory, validated."""
+    cfg_path = _model_dir(path) / CONFIG_FILE
+    try:
+        raw = json.loads(cfg_path.read_text())
+    except json.JSONDecodeError as err:
+        raise CheckpointError(f"{cfg_path}: not valid JSON ({err})") from err
+    if not isinstance(raw, dict) or raw.get("format") != FORMAT:
+        raise CheckpointError(f"{cfg_path}: expected 'format': {FORMAT!r}")
+    if raw.get("version") != VERSION:
+        raise CheckpointError(f"{cfg_path}: unsupported version {raw.get('version')!r} (expected {VERSION})")
+    return CDiTConfig.from_dict(raw.get("kwargs"), source=f"{cfg_path} 'kwargs'"), raw
+
+
+def load_model(path: str | Path, which: str = "ema", device: str | torch.device = "cpu") -> tuple[CDiT, CDiTConfig]:
+    """Load `(model, config)` from a directory written by `save_model` (or a file in it).
+    `which="ema"` reads the EMA weights and fails if none were saved; `"model"` the raw ones."""
+    directory = _model_dir(path)
+    config, raw = read_model_config(directory)
+    if which == "ema":
+        if not raw.get("ema_file"):
+            raise CheckpointError(f"{directory}: saved without EMA weights; use which='model'")
+        file = directory / raw["ema_file"]
+    elif which == "model":
+        file = directory / MODEL_FILE
+    else:
+        raise ValueError(f"which must be 'ema' or 'model', got {which!r}")
+    if not file.is_file():
+        raise FileNotFoundError(f"{file}: weights file listed in {directory / CONFIG_FILE} is missing")
+    return build_with_weights(config, load_file(str(file)), str(file), device), config
+
+
+def count_safetensors_params(file: str | Path) -> int:
+    """Number of values in a safetensors file, from its header only."""
+    total = 0
+    with safe_open(str(file), framework="pt") as f:
+        for key in f.keys():
+            n = 1
+            for dim in f.get_slice(key).get_shape():
+                n *= dim
+            total += n
+    return total
