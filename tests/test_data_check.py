@@ -232,3 +232,19 @@ def test_register_and_list(tmp_path, capsys):
     assert "metric_waypoint_spacing" in capsys.readouterr().err
     assert main(["data"]) == 2  # no subcommand: help
     assert "check" in capsys.readouterr().out
+
+
+def test_load_split_trajectories(clean, capsys):
+    from arforcing.data.format import DataFormatError
+    from arforcing.data.split import load_split_trajectories
+
+    p = DatasetPaths(clean, "recon")
+    assert [t.name for t in load_split_trajectories(p, "train")] == ["traj_0", "traj_1", "traj_2"]
+    (clean / "recon" / "traj_1" / "3.jpg").unlink()
+    with pytest.raises(DataFormatError, match="(?s)1 unusable trajectories.*traj_1.*3.jpg"):
+        load_split_trajectories(p, "train")
+    with pytest.raises(DataFormatError, match="(?s)traj_0.*fewer than the 11"):
+        load_split_trajectories(p, "train", min_length=11, skip_bad=False)
+    got = load_split_trajectories(p, "train", min_length=11, skip_bad=True)
+    assert [t.name for t in got] == ["traj_2"]
+    assert "split train: skipped 2 of 3 trajectories" in capsys.readouterr().err

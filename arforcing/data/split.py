@@ -1,4 +1,5 @@
-"""`arforcing data split`: reproducible train/test splits (GNM's own splitter is unseeded).
+"""Splits: reproducible train/test splits (`arforcing data split`; GNM's own splitter is
+unseeded) and loading the trajectories a split names.
 
 The trajectory names are sorted before shuffling with `numpy.random.default_rng(seed)`, so the
 same seed gives the same split on any machine and file system (directory listing order varies).
@@ -13,8 +14,47 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from arforcing.data.format import DataFormatError, DatasetPaths, load_trajectory, write_split
+from arforcing.data.format import DataFormatError, DatasetPaths, Trajectory, load_trajectory, read_split, write_split
 from arforcing.data.registry import get_dataset
+
+
+def _stderr(msg: str) -> None:
+    print(msg, file=sys.stderr)
+
+
+def load_split_trajectories(
+    paths: DatasetPaths,
+    split: str,
+    *,
+    min_length: int = 1,
+    skip_bad: bool = False,
+    log: Callable[[str], None] = _stderr,
+) -> list[Trajectory]:
+    """Load (and validate) every trajectory the split file names, in the file's order.
+
+    A missing or invalid trajectory, or one shorter than `min_length` frames, is an error that
+    lists all such trajectories; with `skip_bad` they are dropped and their count (and names) is
+    logged -- never dropped silently.
+    """
+    out, bad = [], []
+    for name in read_split(paths.split_file(split)):
+        try:
+            traj = load_trajectory(paths.traj_dir(name))
+        except (DataFormatError, FileNotFoundError) as err:
+            bad.append(f"{name}: {err}")
+            continue
+        if traj.n_frames < min_length:
+            bad.append(f"{name}: {traj.dir} has {traj.n_frames} frames, fewer than the {min_length} a sample needs")
+            continue
+        out.append(traj)
+    if bad and not skip_bad:
+        raise DataFormatError(
+            f"split {paths.split_file(split)}: {len(bad)} unusable trajectories (pass skip_bad / --skip-bad "
+            "to leave them out):\n  " + "\n  ".join(bad)
+        )
+    if bad:
+        log(f"split {split}: skipped {len(bad)} of {len(bad) + len(out)} trajectories:\n  " + "\n  ".join(bad))
+    return out
 
 
 def make_splits(names: Sequence[str], test_fraction: float, seed: int) -> tuple[list[str], list[str]]:
@@ -46,7 +86,7 @@ def split_dataset(
     *,
     skip_bad: bool = False,
     overwrite: bool = False,
-    log: Callable[[str], None] = lambda msg: print(msg, file=sys.stderr),
+    log: Callable[[str], None] = _stderr,
 ) -> tuple[list[str], list[str], list[Path]]:
     """Write `<splits>/<dataset>/{train,test}/traj_names.txt` for the trajectories under ROOT/<dataset>.
 
