@@ -1,0 +1,198 @@
+"""Training checkpoints: everything needed to continue a run bit for bit.
+
+Layout under `DIR/checkpoints/`:
+
+    step_00001000/            one complete checkpoint (written as .tmp-step_00001000, then renamed)
+        model.safetensors     full (unsharded) float32 state dict of the model
+        ema.safetensors       the same for the EMA copy
+        optimizer.safetensors optimizer tensors, keys "state/<param fqn>/<name>"
+        optimizer.json        optimizer param_groups and non-tensor state
+        objective.safetensors objective-owned tensors (only when the objective has state)
+        rng/rank_<r>.safetensors  every RNG state of rank r (its generators, torch CPU and CUDA)
+        config.yaml           the resolved config of the run
+        state.json            step, epoch, position in the epoch, EMA update count, world size (last)
+    latest -> step_00001000   symlink, replaced atomically after a checkpoint is complete
+
+A checkpoint directory only gets its final name once every file is on disk, and `latest` is only
+moved afterwards, so a run killed at any instant (SIGKILL included) leaves the previous checkpoint
+readable. Numbered checkpoints at multiples of `keep_every` are kept; the others are removed once a
+newer one is complete.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from arforcing.utils.io import atomic_path, atomic_write_json, atomic_write_text
+
+STEP_DIR = re.compile(r"^step_(\d{8})$")
+
+
+def step_dir_name(step: int) -> str:
+    return f"step_{step:08d}"
+
+
+def save_tensors(path: Path, tensors: dict[str, torch.Tensor]) -> None:
+    with atomic_path(path) as tmp:
+        save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, str(tmp))
+
+
+def load_tensors(path: Path) -> dict[str, torch.Tensor]:
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint file missing: {path}")
+    return load_file(str(path))
+
+
+def complete_checkpoints(ckpt_root: Path) -> list[tuple[int, Path]]:
+    """(step, dir) of every complete numbered checkpoint, oldest first."""
+    if not ckpt_root.is_dir():
+        return []
+    found = []
+    for entry in ckpt_root.iterdir():
+        m = STEP_DIR.match(entry.name)
+        if m and entry.is_dir() and (entry / "state.json").is_file():
+            found.append((int(m.group(1)), entry))
+    return sorted(found)
+
+
+def resolve_checkpoint(path: str | Path) -> Path:
+    """A checkpoint directory from: a run dir, its checkpoints/ dir, `latest` or a step dir."""
+    p = Path(path)
+    if (p / "state.json").is_file():
+        return p
+    for root in (p / "checkpoints", p):
+        latest = root / "latest"
+        if latest.exists() and (latest / "state.json").is_file():
+            return latest.resolve()
+        found = complete_checkpoints(root)
+        if found:
+            return found[-1][1]
+    raise FileNotFoundError(f"no complete checkpoint under {p} (expected state.json, checkpoints/latest or step_*)")
+
+
+def find_resume_checkpoint(ckpt_root: Path) -> Path | None:
+    """The checkpoint to resume from, or None for a fresh run."""
+    try:
+        return resolve_checkpoint(ckpt_root)
+    except FileNotFoundError:
+        return None
+
+
+def rng_state(generators: dict[str, torch.Generator]) -> dict[str, torch.Tensor]:
+    state = {f"gen/{name}": g.get_state() for name, g in generators.items()}
+    state["torch_cpu"] = torch.get_rng_state()
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["torch_cuda"] = torch.cuda.get_rng_state()
+    return state
+
+
+def set_rng_state(generators: dict[str, torch.Generator], state: dict[str, torch.Tensor], source: Path) -> None:
+    for name, g in generators.items():
+        key = f"gen/{name}"
+        if key not in state:
+            raise ValueError(f"{source}: no RNG state {key!r} (has {sorted(state)})")
+        g.set_state(state[key])
+    torch.set_rng_state(state["torch_cpu"])
+    if "torch_cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state(state["torch_cuda"])
+
+
+def flatten_optimizer_state(osd: dict) -> tuple[dict[str, torch.Tensor], dict]:
+    """Split an FQN-keyed optimizer state dict into tensors and JSON."""
+    tensors: dict[str, torch.Tensor] = {}
+    scalars: dict[str, dict[str, Any]] = {}
+    for fqn, entries in osd["state"].items():
+        for name, value in entries.items():
+            if isinstance(value, torch.Tensor):
+                tensors[f"state/{fqn}/{name}"] = value
+            else:
+                scalars.setdefault(fqn, {})[name] = value
+    return tensors, {"param_groups": osd["param_groups"], "scalars": scalars}
+
+
+def unflatten_optimizer_state(tensors: dict[str, torch.Tensor], meta: dict) -> dict:
+    state: dict[str, dict[str, Any]] = {}
+    for key, value in tensors.items():
+        _, rest = key.split("/", 1)
+        fqn, name = rest.rsplit("/", 1)
+        state.setdefault(fqn, {})[name] = value
+    for fqn, entries in meta["scalars"].items():
+        state.setdefault(fqn, {}).update(entries)
+    groups = [dict(g, betas=tuple(g["betas"])) if "betas" in g else g for g in meta["param_groups"]]
+    return {"state": state, "param_groups": groups}
+
+
+def write_checkpoint_files(tmp_dir: Path, payload: dict[str, Any]) -> None:
+    """Rank 0: write model, EMA, optimizer, objective and config files into `tmp_dir`."""
+    save_tensors(tmp_dir / "model.safetensors", payload["model"])
+    save_tensors(tmp_dir / "ema.safetensors", payload["ema"])
+    opt_tensors, opt_meta = flatten_optimizer_state(payload["optimizer"])
+    save_tensors(tmp_dir / "optimizer.safetensors", opt_tensors)
+    atomic_write_json(tmp_dir / "optimizer.json", opt_meta)
+    if payload.get("objective"):
+        save_tensors(tmp_dir / "objective.safetensors", payload["objective"])
+    atomic_write_text(tmp_dir / "config.yaml", payload["config_yaml"])
+
+
+def write_rng(tmp_dir: Path, rank: int, state: dict[str, torch.Tensor]) -> None:
+    save_tensors(tmp_dir / "rng" / f"rank_{rank}.safetensors", state)
+
+
+def tmp_dir_for(ckpt_root: Path, step: int) -> Path:
+    return ckpt_root / f".tmp-{step_dir_name(step)}"
+
+
+def finalize_checkpoint(ckpt_root: Path, step: int, state: dict[str, Any], keep_every: int) -> Path:
+    """Rank 0, after every rank wrote its files: state.json last, rename, move `latest`, prune."""
+    tmp = tmp_dir_for(ckpt_root, step)
+    atomic_write_json(tmp / "state.json", state)
+    final = ckpt_root / step_dir_name(step)
+    if final.exists():  # left by a run killed after the rename but before `latest` moved
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    link_tmp = ckpt_root / ".latest.tmp"
+    if link_tmp.is_symlink() or link_tmp.exists():
+        link_tmp.unlink()
+    os.symlink(final.name, link_tmp)
+    os.replace(link_tmp, ckpt_root / "latest")
+    for old_step, old_dir in complete_checkpoints(ckpt_root):
+        if old_step != step and not (keep_every > 0 and old_step % keep_every == 0):
+            shutil.rmtree(old_dir)
+    return final
+
+
+def clean_partial(ckpt_root: Path) -> None:
+    """Remove half-written checkpoint directories left by a killed run."""
+    if ckpt_root.is_dir():
+        for entry in ckpt_root.glob(".tmp-step_*"):
+            shutil.rmtree(entry, ignore_errors=True)
+
+
+def read_checkpoint(ckpt_dir: Path) -> dict[str, Any]:
+    """Everything but the RNG files (each rank reads its own with `read_rng`)."""
+    state = json.loads((ckpt_dir / "state.json").read_text())
+    out = {
+        "state": state,
+        "model": load_tensors(ckpt_dir / "model.safetensors"),
+        "ema": load_tensors(ckpt_dir / "ema.safetensors"),
+        "optimizer": unflatten_optimizer_state(
+            load_tensors(ckpt_dir / "optimizer.safetensors"),
+            json.loads((ckpt_dir / "optimizer.json").read_text()),
+        ),
+        "objective": {},
+    }
+    if (ckpt_dir / "objective.safetensors").is_file():
+        out["objective"] = load_tensors(ckpt_dir / "objective.safetensors")
+    return out
+
+
+def read_rng(ckpt_dir: Path, rank: int) -> dict[str, torch.Tensor]:
+    return load_tensors(ckpt_dir / "rng" / f"rank_{rank}.safetensors")
