@@ -16,6 +16,7 @@ from arforcing.data.format import (
     write_trajectory,
 )
 from arforcing.data.registry import DatasetSpec, UnknownDatasetError, get_dataset, list_datasets, register_dataset
+from arforcing.data.split import load_split_trajectories
 
 __all__ = [
     "DataFormatError",
@@ -26,6 +27,7 @@ __all__ = [
     "UnknownDatasetError",
     "get_dataset",
     "list_datasets",
+    "load_split_trajectories",
     "load_trajectory",
     "read_eval_index",
     "read_split",
