@@ -1,0 +1,250 @@
+"""Autoregressive generation with a CDiT world model: the engine evaluation and planning share.
+
+A rollout starts from K context latents and a sequence of N per-step actions. For every step it
+samples the next frame with a chosen sampler (DDIM or ancestral DDPM on a respaced chain),
+appends it to the context and drops the oldest frame:
+
+    ctx_0 = x_cond                                   (B, K, C, H, W), oldest first
+    x_k   = sample(model | ctx_k, y = actions[:, k], rel_t = rel_t[:, k])
+    ctx_{k+1} = cat(ctx_k[:, 1:], update(x_k))       update: latent (default) or
+                                                     decode -> clamp [-1, 1] -> encode
+
+B is any batch: samples, or samples x candidates for planning (`expand_candidates`). The
+model's context embedding (patchify + position embedding, `model.embed_context`) is computed
+once per generated frame and reused by all denoising steps when the model offers it; the
+context keys/values depend on the timestep and are recomputed inside the model.
+
+Randomness comes only from `generator`: a torch.Generator shared by the batch, or a list of B
+generators (one per sample; then sample i's result does not depend on the rest of the batch).
+Without one, a fresh generator seeded 0 is used (library code never touches the global RNG).
+"""
+
+from __future__ import annotations
+
+import inspect
+from typing import Any, Callable, Sequence
+
+import torch
+
+from arforcing.diffusion import GaussianDiffusion, randn_like
+from arforcing.diffusion.noise import GeneratorLike
+
+SAMPLERS = ("ddim", "ddpm")
+CONTEXT_UPDATES = ("latent", "pixel_roundtrip")
+
+
+# ---------------------------------------------------------------------------------- helpers
+def expand_candidates(x: torch.Tensor, num_candidates: int) -> torch.Tensor:
+    """Repeat every sample `num_candidates` times along the batch: (B, ...) -> (B*M, ...).
+
+    Sample-major order: row b*M + m is candidate m of sample b (undo with `fold_candidates`).
+    """
+    if num_candidates < 1:
+        raise ValueError(f"num_candidates must be >= 1, got {num_candidates}")
+    return x.repeat_interleave(num_candidates, dim=0)
+
+
+def fold_candidates(x: torch.Tensor, num_samples: int) -> torch.Tensor:
+    """(B*M, ...) -> (B, M, ...), the inverse view of `expand_candidates`."""
+    if x.shape[0] % num_samples:
+        raise ValueError(f"batch {x.shape[0]} is not a multiple of num_samples={num_samples}")
+    return x.view(num_samples, x.shape[0] // num_samples, *x.shape[1:])
+
+
+def sampling_chain(diffusion: GaussianDiffusion, steps: int | str | None) -> GaussianDiffusion:
+    """The respaced chain to sample on: `diffusion` itself (steps=None) or `diffusion.respaced(steps)`.
+
+    steps: 250 / "250" = NWM's evaluation spacing (both ends included), 25, 10, or "ddimN".
+    Chains are cached on the diffusion object, so repeated calls build nothing.
+    """
+    if steps is None:
+        return diffusion
+    if isinstance(steps, int) and steps < 2:
+        raise ValueError(f"steps must be >= 2, got {steps}")
+    return diffusion.respaced(steps)
+
+
+def _context_embedder(model: Any) -> Callable[[torch.Tensor], torch.Tensor] | None:
+    """`embed_context` of the model (or of a DDP/FSDP-style `.module`) if its forward takes context_tokens."""
+    target = model
+    for _ in range(3):
+        fn = getattr(target, "embed_context", None)
+        if callable(fn):
+            try:
+                params = inspect.signature(target.forward).parameters
+            except (TypeError, ValueError, AttributeError):
+                return None
+            takes = "context_tokens" in params or any(p.kind is p.VAR_KEYWORD for p in params.values())
+            return fn if takes else None
+        target = getattr(target, "module", None)
+        if target is None:
+            return None
+    return None
+
+
+def _as_rel_t(rel_t, batch: int, steps: int, device, dtype) -> torch.Tensor:
+    """scalar | (N,) | (B, N) -> (B, N) tensor."""
+    r = torch.as_tensor(rel_t, dtype=dtype, device=device)
+    if r.ndim == 0:
+        return r.expand(batch, steps)
+    if r.ndim == 1 and r.shape[0] == steps:
+        return r.unsqueeze(0).expand(batch, steps)
+    if r.shape == (batch, steps):
+        return r
+    raise ValueError(f"rel_t: expected a scalar, ({steps},) or ({batch}, {steps}); got shape {tuple(r.shape)}")
+
+
+def _check_generator(generator: GeneratorLike, batch: int) -> GeneratorLike:
+    if generator is None:
+        return torch.Generator().manual_seed(0)
+    if isinstance(generator, torch.Generator):
+        return generator
+    gens = list(generator)
+    if len(gens) != batch or not all(isinstance(g, torch.Generator) for g in gens):
+        raise ValueError(f"generator: expected a torch.Generator or a list of {batch} generators")
+    return gens
+
+
+def _roundtrip(tokenizer: Any, latents: torch.Tensor, generator: GeneratorLike) -> torch.Tensor:
+    """decode -> clamp to [-1, 1] -> encode, what NWM's evaluation does between rollout steps."""
+    images = tokenizer.decode(latents).clamp(-1, 1)
+    if isinstance(generator, torch.Generator):
+        out = tokenizer.encode(images, generator=generator)
+    else:  # per-sample generators keep a sample's re-encoding independent of the batch
+        out = torch.cat([tokenizer.encode(images[i : i + 1], generator=g) for i, g in enumerate(generator)])
+    out = out.to(device=latents.device, dtype=latents.dtype)
+    if out.shape != latents.shape:
+        raise ValueError(
+            f"pixel_roundtrip: re-encoded latents have shape {tuple(out.shape)}, expected {tuple(latents.shape)}; "
+            "is the tokenizer the one the latents came from?"
+        )
+    return out
+
+
+# ---------------------------------------------------------------------------------- sampling
+@torch.no_grad()
+def sample_frame(
+    model: Callable,
+    chain: GaussianDiffusion,
+    x_cond: torch.Tensor,
+    y: torch.Tensor,
+    rel_t: torch.Tensor,
+    *,
+    sampler: str = "ddim",
+    eta: float = 0.0,
+    generator: GeneratorLike,
+    clip_denoised: bool = False,
+) -> torch.Tensor:
+    """One frame from pure noise on `chain`: x_cond (B,K,C,H,W), y (B,3), rel_t (B,) -> (B,C,H,W)."""
+    b, _, c, h, w = x_cond.shape
+    embed = _context_embedder(model)
+    if embed is not None:
+        kwargs = {"y": y, "rel_t": rel_t, "context_tokens": embed(x_cond)}
+    else:
+        kwargs = {"y": y, "x_cond": x_cond, "rel_t": rel_t}
+    shape = (b, c, h, w)
+    noise = randn_like(torch.empty(shape, device=x_cond.device, dtype=x_cond.dtype), generator)
+    if sampler == "ddpm":
+        return chain.p_sample_loop(model, shape, noise=noise, clip_denoised=clip_denoised, model_kwargs=kwargs,
+                                   generator=generator)
+    return chain.ddim_sample_loop(model, shape, noise=noise, clip_denoised=clip_denoised, model_kwargs=kwargs,
+                                  eta=eta, generator=generator)
+
+
+def _check_common(sampler: str, eta: float, x_cond: torch.Tensor) -> None:
+    if sampler not in SAMPLERS:
+        raise ValueError(f"sampler {sampler!r}: expected one of {SAMPLERS}")
+    if eta < 0:
+        raise ValueError(f"eta must be >= 0, got {eta}")
+    if x_cond.ndim != 5:
+        raise ValueError(f"x_cond: expected (B, K, C, H, W), got shape {tuple(x_cond.shape)}")
+
+
+def rollout(
+    model: Callable,
+    diffusion: GaussianDiffusion,
+    x_cond: torch.Tensor,
+    actions: torch.Tensor,
+    rel_t: float | torch.Tensor,
+    *,
+    sampler: str = "ddim",
+    steps: int | str | None = None,
+    eta: float = 0.0,
+    generator: torch.Generator | Sequence[torch.Generator] | None = None,
+    context_update: str = "latent",
+    tokenizer: Any = None,
+    return_all: bool = True,
+    clip_denoised: bool = False,
+) -> torch.Tensor:
+    """Generate N frames autoregressively.
+
+    x_cond: (B, K, C, H, W) context latents, oldest first; actions: (B, N, 3) per-step actions;
+    rel_t: scalar, (N,) or (B, N) relative time of each step's target (1/128 per frame at the
+    dataset's frame rate). sampler "ddim" (eta >= 0; 0 = deterministic) or "ddpm" (ancestral,
+    eta ignored); steps: respaced chain length (10, 25, 250, "ddimN"; None = `diffusion` as is).
+    context_update "latent" appends the sampled latent; "pixel_roundtrip" appends
+    tokenizer.encode(tokenizer.decode(x).clamp(-1, 1)) (needs `tokenizer`); the returned frames
+    are the sampled latents in both modes.
+    Returns (B, N, C, H, W), or only the last frame (B, C, H, W) with return_all=False.
+    """
+    _check_common(sampler, eta, x_cond)
+    if context_update not in CONTEXT_UPDATES:
+        raise ValueError(f"context_update {context_update!r}: expected one of {CONTEXT_UPDATES}")
+    if context_update == "pixel_roundtrip" and tokenizer is None:
+        raise ValueError("context_update='pixel_roundtrip' needs a tokenizer (encode/decode)")
+    b = x_cond.shape[0]
+    if actions.ndim != 3 or actions.shape[0] != b or actions.shape[2] != 3:
+        raise ValueError(f"actions: expected ({b}, N, 3), got shape {tuple(actions.shape)}")
+    n = actions.shape[1]
+    if n < 1:
+        raise ValueError("actions: a rollout needs at least one step")
+    rel = _as_rel_t(rel_t, b, n, x_cond.device, x_cond.dtype)
+    actions = actions.to(device=x_cond.device, dtype=x_cond.dtype)
+    gen = _check_generator(generator, b)
+    chain = sampling_chain(diffusion, steps)
+
+    ctx = x_cond
+    frames: list[torch.Tensor] = []
+    frame = x_cond[:, -1]
+    for k in range(n):
+        frame = sample_frame(model, chain, ctx, actions[:, k], rel[:, k], sampler=sampler, eta=eta,
+                             generator=gen, clip_denoised=clip_denoised)
+        if return_all:
+            frames.append(frame)
+        if k + 1 < n:  # the context after the last step is never used
+            new = frame if context_update == "latent" else _roundtrip(tokenizer, frame, gen)
+            ctx = torch.cat([ctx[:, 1:], new.unsqueeze(1)], dim=1)
+    return torch.stack(frames, dim=1) if return_all else frame
+
+
+def predict_time(
+    model: Callable,
+    diffusion: GaussianDiffusion,
+    x_cond: torch.Tensor,
+    y: torch.Tensor,
+    rel_t: float | torch.Tensor,
+    *,
+    sampler: str = "ddim",
+    steps: int | str | None = None,
+    eta: float = 0.0,
+    generator: torch.Generator | Sequence[torch.Generator] | None = None,
+    clip_denoised: bool = False,
+) -> torch.Tensor:
+    """NWM's "time" mode: one direct prediction k frames ahead.
+
+    x_cond (B, K, C, H, W); y (B, 3) the action to the target (normalised cumulative pose);
+    rel_t scalar or (B,) = k/128. Same samplers and generator semantics as `rollout`.
+    Returns (B, C, H, W).
+    """
+    _check_common(sampler, eta, x_cond)
+    b = x_cond.shape[0]
+    if y.shape != (b, 3):
+        raise ValueError(f"y: expected ({b}, 3), got shape {tuple(y.shape)}")
+    rel = torch.as_tensor(rel_t, dtype=x_cond.dtype, device=x_cond.device)
+    if rel.ndim == 0:
+        rel = rel.expand(b)
+    elif rel.shape != (b,):
+        raise ValueError(f"rel_t: expected a scalar or ({b},), got shape {tuple(rel.shape)}")
+    gen = _check_generator(generator, b)
+    return sample_frame(model, sampling_chain(diffusion, steps), x_cond, y.to(x_cond), rel, sampler=sampler,
+                        eta=eta, generator=gen, clip_denoised=clip_denoised)

@@ -1,0 +1,231 @@
+"""arforcing.rollout: context shift semantics, samplers, determinism, batching, both context updates, time mode."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn as nn
+
+from arforcing.diffusion import create_diffusion
+from arforcing.rollout import expand_candidates, fold_candidates, predict_time, rollout, sampling_chain
+
+K, C, S = 2, 4, 8  # context frames, latent channels, latent size
+
+
+class OldestPlusAction(nn.Module):
+    """x0-predicting stand-in with the CDiT forward signature: x̂0 = oldest context frame + y_x + rel_t.
+
+    Under DDIM (eta 0) with x0 prediction the final sample is exactly x̂0, so a rollout must give
+    a sequence that can be written down by hand. No context-caching API.
+    """
+
+    def __init__(self):
+        super().__init__()
+        self.embed_calls = 0
+        self.forward_calls = 0
+        self.t_seen: list[torch.Tensor] = []
+
+    def predict(self, oldest, y, rel_t):
+        x0 = oldest + (y[:, 0] + rel_t).view(-1, 1, 1, 1)
+        return torch.cat([x0, torch.zeros_like(x0)], dim=1)  # learn_sigma: variance values 0
+
+    def forward(self, x, t, y, x_cond, rel_t):
+        self.forward_calls += 1
+        self.t_seen.append(t.clone())
+        return self.predict(x_cond[:, 0], y, rel_t)
+
+
+class WithContextAPI(OldestPlusAction):
+    """Offers the CDiT context API: `embed_context` (counted) and `forward(..., context_tokens=)`."""
+
+    def embed_context(self, x_cond):
+        self.embed_calls += 1
+        return x_cond.flatten(1, 2)  # (B, K*C, H, W) stands in for tokens
+
+    def forward(self, x, t, y, x_cond=None, rel_t=None, *, context_tokens=None):
+        self.forward_calls += 1
+        self.t_seen.append(t.clone())
+        oldest = x_cond[:, 0] if context_tokens is None else context_tokens[:, :C]
+        return self.predict(oldest, y, rel_t)
+
+
+class EmbedButNoTokens(OldestPlusAction):
+    """Has an `embed_context` but its forward takes no context_tokens: the engine must not use it."""
+
+    def embed_context(self, x_cond):
+        self.embed_calls += 1
+        return x_cond
+
+
+class ScaleTokenizer:
+    """A pixel-like stand-in: latent = image / 2, so decode -> clamp [-1, 1] -> encode clamps latents to +-0.5."""
+
+    def encode(self, images, generator=None):
+        return images * 0.5
+
+    def decode(self, latents):
+        return latents * 2.0
+
+
+def expected_oldest_plus(x_cond, actions, rel_t, update=lambda x: x):
+    ctx, out = x_cond, []
+    for k in range(actions.shape[1]):
+        frame = ctx[:, 0] + (actions[:, k, 0] + rel_t[:, k]).view(-1, 1, 1, 1)
+        out.append(frame)
+        ctx = torch.cat([ctx[:, 1:], update(frame).unsqueeze(1)], dim=1)
+    return torch.stack(out, dim=1)
+
+
+@pytest.fixture(scope="module")
+def x0_diffusion():
+    return create_diffusion("", predict_xstart=True)
+
+
+@pytest.fixture(scope="module")
+def eps_diffusion():
+    return create_diffusion("")
+
+
+@pytest.fixture(scope="module")
+def cdit():
+    from arforcing.models import CDiT_models
+
+    model = CDiT_models["CDiT-N/2"](input_size=S, context_size=K, in_channels=C, generator=torch.Generator().manual_seed(0))
+    g = torch.Generator().manual_seed(1)
+    with torch.no_grad():  # NWM's init zeroes adaLN and the final layer (output 0): perturb everything
+        for p in model.parameters():
+            p.copy_(torch.randn(p.shape, generator=g) * 0.05)
+    return model.eval()
+
+
+def inputs(b=2, n=3, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    x_cond = torch.randn(b, K, C, S, S, generator=g) * 0.3
+    actions = torch.rand(b, n, 3, generator=g) * 2 - 1
+    return x_cond, actions
+
+
+@pytest.mark.parametrize("cls", [WithContextAPI, OldestPlusAction, EmbedButNoTokens])
+def test_context_shift_semantics(x0_diffusion, cls):
+    model = cls()
+    x_cond, actions = inputs(b=2, n=4)
+    rel = torch.tensor([1.0, 2.0, 3.0, 4.0]) / 128
+    got = rollout(model, x0_diffusion, x_cond, actions, rel, sampler="ddim", steps=10)
+    want = expected_oldest_plus(x_cond, actions, rel.expand(2, 4))
+    assert got.shape == (2, 4, C, S, S)
+    assert torch.allclose(got, want, atol=1e-6), (got - want).abs().max()
+    # 4 frames x 10 denoising steps, context embedded once per frame when the model offers it.
+    assert model.forward_calls == 40
+    assert model.embed_calls == (4 if cls is WithContextAPI else 0)
+    # The model sees the ORIGINAL timesteps of the 10-step chain, highest first.
+    assert model.t_seen[0].tolist() == [999, 999] and model.t_seen[9].tolist() == [0, 0]
+    assert sorted({int(t[0]) for t in model.t_seen[:10]}) == sampling_chain(x0_diffusion, 10).timestep_map.tolist()
+
+
+def test_pixel_roundtrip_context_update(x0_diffusion):
+    model = WithContextAPI()
+    x_cond, actions = inputs(b=2, n=4, seed=3)
+    actions = actions * 1.5  # push frames beyond +-0.5 so the clamp in the round trip matters
+    rel = torch.full((2, 4), 1 / 128)
+    tok = ScaleTokenizer()
+    got = rollout(model, x0_diffusion, x_cond, actions, rel, steps=5, context_update="pixel_roundtrip", tokenizer=tok)
+    want = expected_oldest_plus(x_cond, actions, rel, update=lambda x: x.clamp(-0.5, 0.5))
+    assert torch.allclose(got, want, atol=1e-6)
+    latent = rollout(model, x0_diffusion, x_cond, actions, rel, steps=5)
+    assert not torch.allclose(got, latent, atol=1e-3)  # the modes really differ here
+    with pytest.raises(ValueError, match="tokenizer"):
+        rollout(model, x0_diffusion, x_cond, actions, rel, steps=5, context_update="pixel_roundtrip")
+    with pytest.raises(ValueError, match="context_update"):
+        rollout(model, x0_diffusion, x_cond, actions, rel, steps=5, context_update="pixels")
+
+
+@pytest.mark.parametrize("sampler,steps", [("ddim", 10), ("ddpm", 10), ("ddim", "ddim25")])
+def test_cdit_shapes_and_determinism(cdit, eps_diffusion, sampler, steps):
+    x_cond, actions = inputs(b=2, n=2)
+    kw = dict(sampler=sampler, steps=steps, eta=0.5 if sampler == "ddim" else 0.0)
+    a = rollout(cdit, eps_diffusion, x_cond, actions, 1 / 128, generator=torch.Generator().manual_seed(9), **kw)
+    b = rollout(cdit, eps_diffusion, x_cond, actions, 1 / 128, generator=torch.Generator().manual_seed(9), **kw)
+    c = rollout(cdit, eps_diffusion, x_cond, actions, 1 / 128, generator=torch.Generator().manual_seed(10), **kw)
+    assert a.shape == (2, 2, C, S, S) and torch.isfinite(a).all()
+    assert torch.equal(a, b) and not torch.allclose(a, c)
+    last = rollout(cdit, eps_diffusion, x_cond, actions, 1 / 128, generator=torch.Generator().manual_seed(9),
+                   return_all=False, **kw)
+    assert torch.equal(last, a[:, -1])
+
+
+def test_no_global_rng(cdit, eps_diffusion):
+    x_cond, actions = inputs(b=1, n=1)
+    torch.manual_seed(0)
+    state = torch.get_rng_state()
+    a = rollout(cdit, eps_diffusion, x_cond, actions, 1 / 128, sampler="ddpm", steps=5)
+    assert torch.equal(torch.get_rng_state(), state)
+    assert torch.equal(a, rollout(cdit, eps_diffusion, x_cond, actions, 1 / 128, sampler="ddpm", steps=5))
+
+
+def test_batch_invariance_with_per_sample_generators(cdit, x0_diffusion):
+    # x0 prediction keeps this random-weight CDiT's frames O(1) (eps prediction would blow them
+    # up), so atol 1e-5 is a real check.
+    x_cond, actions = inputs(b=3, n=2, seed=5)
+    rel = torch.tensor([[1.0, 1.0], [2.0, 2.0], [4.0, 4.0]]) / 128
+    gens = lambda seeds: [torch.Generator().manual_seed(s) for s in seeds]  # noqa: E731
+    batch = rollout(cdit, x0_diffusion, x_cond, actions, rel, sampler="ddpm", steps=8, generator=gens([1, 2, 3]))
+    alone = rollout(cdit, x0_diffusion, x_cond[1:2], actions[1:2], rel[1:2], sampler="ddpm", steps=8,
+                    generator=gens([2]))
+    assert torch.allclose(alone, batch[1:2], atol=1e-5), (alone - batch[1:2]).abs().max()
+
+
+def test_context_api_matches_plain_forward(cdit, x0_diffusion):
+    """Precomputed context tokens give the same rollout as passing x_cond every step."""
+    plain = lambda x, t, y, x_cond, rel_t: cdit(x, t, y, x_cond, rel_t)  # noqa: E731 - hides embed_context
+    x_cond, actions = inputs(b=2, n=2, seed=7)
+    a = rollout(cdit, x0_diffusion, x_cond, actions, 1 / 128, steps=6, generator=torch.Generator().manual_seed(0))
+    b = rollout(plain, x0_diffusion, x_cond, actions, 1 / 128, steps=6, generator=torch.Generator().manual_seed(0))
+    assert torch.allclose(a, b, atol=1e-5)
+
+
+def test_candidates(cdit, x0_diffusion):
+    x_cond, _ = inputs(b=2, n=1)
+    m = 3
+    ctx = expand_candidates(x_cond, m)
+    assert ctx.shape == (6, K, C, S, S) and torch.equal(ctx[4], x_cond[1])
+    cand = torch.rand(2, m, 2, 3, generator=torch.Generator().manual_seed(2)) * 2 - 1
+    cand[:, 1] = cand[:, 0]  # candidates 0 and 1 share their actions
+    gens = [torch.Generator().manual_seed(50 + i % m) for i in range(2 * m)]  # same noise per candidate slot
+    out = rollout(cdit, x0_diffusion, ctx, cand.flatten(0, 1), 1 / 128, steps=5, generator=gens)
+    out = fold_candidates(out, 2)
+    assert out.shape == (2, m, 2, C, S, S)
+    gens2 = [torch.Generator().manual_seed(50) for _ in range(2)]
+    same = rollout(cdit, x0_diffusion, x_cond, cand[:, 0], 1 / 128, steps=5, generator=gens2)
+    assert torch.allclose(out[:, 0], same, atol=1e-5)
+    assert not torch.allclose(out[:, 0], out[:, 2], atol=1e-3)
+    with pytest.raises(ValueError):
+        fold_candidates(out.flatten(0, 1)[:5], 2)
+
+
+def test_predict_time(x0_diffusion, cdit, eps_diffusion):
+    model = OldestPlusAction()
+    x_cond, actions = inputs(b=2, n=1)
+    rel = torch.tensor([4.0, 16.0]) / 128
+    got = predict_time(model, x0_diffusion, x_cond, actions[:, 0], rel, steps=10)
+    assert torch.allclose(got, x_cond[:, 0] + (actions[:, 0, 0] + rel).view(-1, 1, 1, 1), atol=1e-6)
+    # Time mode is a one-step rollout through the same sampling code.
+    a = predict_time(cdit, eps_diffusion, x_cond, actions[:, 0], rel, sampler="ddpm", steps=5,
+                     generator=torch.Generator().manual_seed(4))
+    b = rollout(cdit, eps_diffusion, x_cond, actions, rel[:, None], sampler="ddpm", steps=5,
+                generator=torch.Generator().manual_seed(4))
+    assert torch.equal(a, b[:, 0])
+
+
+def test_bad_inputs(x0_diffusion):
+    model = OldestPlusAction()
+    x_cond, actions = inputs(b=2, n=2)
+    with pytest.raises(ValueError, match="sampler"):
+        rollout(model, x0_diffusion, x_cond, actions, 0.0, sampler="euler")
+    with pytest.raises(ValueError, match="actions"):
+        rollout(model, x0_diffusion, x_cond, actions[:, :, :2], 0.0)
+    with pytest.raises(ValueError, match="rel_t"):
+        rollout(model, x0_diffusion, x_cond, actions, torch.zeros(3))
+    with pytest.raises(ValueError, match="generator"):
+        rollout(model, x0_diffusion, x_cond, actions, 0.0, generator=[torch.Generator()])
+    with pytest.raises(ValueError, match="x_cond"):
+        predict_time(model, x0_diffusion, x_cond[:, 0], actions[:, 0], 0.0)
