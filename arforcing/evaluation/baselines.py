@@ -1,0 +1,107 @@
+"""Trivial baselines, evaluated as "models" on exactly the samples the world model sees.
+
+- `copy_last`: predict that nothing changes: every future frame = the last context frame.
+- `mean_frame`: predict the average training image of the dataset (pixel mean of the train split
+  at the evaluation resolution), the best constant prediction under squared error.
+
+A world model that does not beat both has not learned the dynamics (see issue 8); every table and
+plot therefore shows them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from arforcing.data.format import DatasetPaths, load_trajectory, read_split
+from arforcing.data.images import load_frames
+from arforcing.utils.io import atomic_path, atomic_write_json
+
+BASELINES = ("copy_last", "mean_frame")
+BASELINE_LABELS = {"copy_last": "copy last context frame", "mean_frame": "mean training frame"}
+
+
+def parse_baselines(names: str | Sequence[str]) -> tuple[str, ...]:
+    """'copy_last,mean_frame' -> validated tuple; '' or 'none' -> (). Unknown names raise ValueError."""
+    items = [n.strip().lower() for n in (names.split(",") if isinstance(names, str) else names)]
+    items = [n for n in items if n and n != "none"]
+    unknown = [n for n in items if n not in BASELINES]
+    if unknown:
+        raise ValueError(f"unknown baseline(s) {', '.join(map(repr, unknown))}; valid baselines: {', '.join(BASELINES)}")
+    return tuple(dict.fromkeys(items))
+
+
+def copy_last(x_cond: torch.Tensor) -> torch.Tensor:
+    """`x_cond (B, K, 3, H, W)` context images -> `(B, 3, H, W)` the prediction for every horizon."""
+    if x_cond.dim() != 5:
+        raise ValueError(f"copy_last expects context images (B, K, 3, H, W); got {tuple(x_cond.shape)}")
+    return x_cond[:, -1]
+
+
+@dataclass(frozen=True)
+class MeanFrameInfo:
+    split: str
+    image_size: int
+    n_trajectories: int
+    n_frames_total: int
+    n_frames_used: int
+    split_sha256: str
+
+
+def _frame_subset(counts: Sequence[int], max_frames: int | None) -> list[tuple[int, int]]:
+    """(trajectory index, frame index) pairs: every frame, or `max_frames` evenly spaced ones."""
+    pairs = [(t, i) for t, n in enumerate(counts) for i in range(n)]
+    if max_frames is None or len(pairs) <= max_frames:
+        return pairs
+    keep = np.linspace(0, len(pairs) - 1, max_frames).round().astype(np.int64)
+    return [pairs[k] for k in np.unique(keep)]
+
+
+def mean_training_frame(
+    paths: DatasetPaths,
+    image_size: int,
+    *,
+    split: str = "train",
+    max_frames: int | None = 4000,
+    cache_dir: str | Path | None = None,
+    workers: int = 0,
+) -> tuple[torch.Tensor, MeanFrameInfo]:
+    """Pixel mean of the `split` frames (through the standard image pipeline) -> `(3, S, S)` in [-1, 1].
+
+    With more than `max_frames` frames an evenly spaced subset is averaged (deterministic). With
+    `cache_dir`, the result is stored there keyed by the split file's content, size and subset.
+    """
+    split_file = paths.split_file(split)
+    if not split_file.is_file():
+        raise FileNotFoundError(f"{split_file}: {split} split file does not exist (needed for the mean_frame baseline)")
+    names = read_split(split_file)
+    if not names:
+        raise ValueError(f"{split_file}: the {split} split is empty; the mean_frame baseline needs training frames")
+    split_sha = hashlib.sha256(split_file.read_bytes()).hexdigest()
+    key = hashlib.sha256(f"{paths.dataset}|{split_sha}|{image_size}|{max_frames}".encode()).hexdigest()[:16]
+    cached = Path(cache_dir) / f"mean_frame_{paths.dataset}_{image_size}px_{key}" if cache_dir else None
+    if cached is not None and (cached / "mean.npy").is_file() and (cached / "info.json").is_file():
+        info = MeanFrameInfo(**json.loads((cached / "info.json").read_text()))
+        return torch.from_numpy(np.load(cached / "mean.npy")), info
+
+    trajs = [load_trajectory(paths.traj_dir(n)) for n in names]
+    subset = _frame_subset([t.n_frames for t in trajs], max_frames)
+    total = torch.zeros(3, image_size, image_size, dtype=torch.float64)
+    for start in range(0, len(subset), 256):  # bounded memory for big splits
+        chunk = subset[start : start + 256]
+        frames = load_frames([trajs[t].frame_path(i) for t, i in chunk], image_size, workers=workers)
+        total += frames.double().sum(dim=0)
+    mean = (total / len(subset)).float()
+    info = MeanFrameInfo(split, image_size, len(trajs), sum(t.n_frames for t in trajs), len(subset), split_sha)
+    if cached is not None:
+        # info first: mean.npy is what marks the cache entry complete
+        atomic_write_json(cached / "info.json", asdict(info))
+        with atomic_path(cached / "mean.npy") as tmp, open(tmp, "wb") as f:
+            np.save(f, mean.numpy())
+    return mean, info

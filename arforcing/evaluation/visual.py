@@ -1,0 +1,329 @@
+"""Visual long-horizon evaluation (NWM "time" and "rollout" modes) with trivial baselines.
+
+    result = run_visual_eval(predictor, VisualEvalConfig(root=..., dataset=..., mode="rollout"), out_dir)
+
+writes `out_dir/visual_<dataset>_<mode>.json` (schema in docs/evaluation.md) and returns it as a
+dict. The model is anything implementing `Predictor` (a checkpoint: `CheckpointPredictor`); the
+baselines `copy_last` and `mean_frame` are scored on exactly the same observations and horizons.
+
+Order of work, so bad input fails fast: metric/baseline names -> horizons -> split and eval index
+(every entry checked) -> checkpoint vs data compatibility -> metric weights -> mean training frame
+-> the long loop. The loop writes one shard per batch (see visual_results) and skips observations
+already scored, so an interrupted run resumes where it stopped; a work directory whose recorded
+configuration differs from the current one is refused instead of silently mixed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Protocol, Sequence
+
+import numpy as np
+import torch
+
+from arforcing.data.format import DatasetPaths
+from arforcing.data.registry import get_dataset
+from arforcing.evaluation import visual_results as vr
+from arforcing.evaluation.baselines import BASELINE_LABELS, copy_last, mean_training_frame, parse_baselines
+from arforcing.evaluation.visual_samples import BatchBuilder, EvalBatch, frame_size, load_observations, make_plan
+from arforcing.metrics import DEFAULT_METRICS, MetricSuite, MetricWeights, parse_metric_names
+from arforcing.metrics.pixel import quantize
+from arforcing.utils.io import atomic_path, atomic_write_json
+
+SCHEMA = "arforcing.eval.visual/1"
+
+
+class Predictor(Protocol):
+    """A world model as the evaluation sees it (images in [-1, 1], one generator per sample)."""
+
+    image_size: int
+    context_size: int
+    len_traj_pred: int | None  # training rollout length in frames; None = unknown
+
+    def identity(self) -> dict: ...
+
+    def predict_time(self, x_cond: torch.Tensor, y: torch.Tensor, rel_t: torch.Tensor,
+                     generators: list[torch.Generator]) -> torch.Tensor:
+        """x_cond (B, K, 3, S, S), y (B, 3), rel_t (B,) -> (B, 3, S, S)."""
+
+    def rollout(self, x_cond: torch.Tensor, actions: torch.Tensor, rel_t: torch.Tensor,
+                generators: list[torch.Generator], keep: Sequence[int] | None = None) -> torch.Tensor:
+        """x_cond (B, K, 3, S, S), actions (B, N, 3), rel_t (1,) -> (B, len(keep) or N, 3, S, S)."""
+
+
+@dataclass
+class VisualEvalConfig:
+    root: str
+    dataset: str
+    mode: str = "time"  # time | rollout
+    fps: int = 4  # rollout frame rate (rollout mode)
+    horizons: tuple[float, ...] = (1, 2, 4, 8, 16)  # seconds
+    goals_per_obs: int | None = None  # generations per observation; None: 4 (time) / 1 (rollout)
+    metrics: tuple[str, ...] = DEFAULT_METRICS
+    baselines: tuple[str, ...] = ("copy_last", "mean_frame")
+    sampler: str = "ddim"
+    steps: int = 10
+    seed: int = 0
+    batch_size: int = 8  # observations per batch (and per shard)
+    split: str = "test"
+    splits_dir: str | None = None
+    index: str | None = None  # None: the split's time.pkl/rollout.pkl if present, else generated
+    index_stride: int = 16
+    max_samples: int | None = None
+    actions: str = "train"  # train | nwm_compat (rollout mode)
+    n_boot: int = 2000
+    save_images: bool = False
+    video_samples: int = 2  # observations whose full prediction is kept for the report
+    mean_frame_max: int = 4000
+    weights: MetricWeights = field(default_factory=MetricWeights)
+
+    def goals(self) -> int:
+        g = self.goals_per_obs if self.goals_per_obs is not None else (4 if self.mode == "time" else 1)
+        if g < 1:
+            raise ValueError(f"goals_per_obs must be >= 1, got {g}")
+        return g
+
+
+def sample_generators(seed: int, keys: Sequence[str]) -> list[torch.Generator]:
+    """One generator per sample, seeded from (seed, key): results do not depend on batching."""
+    gens = []
+    for key in keys:
+        digest = hashlib.sha256(f"{seed}|{key}".encode()).digest()
+        gens.append(torch.Generator().manual_seed(int.from_bytes(digest[:8], "little") & (2**63 - 1)))
+    return gens
+
+
+def _fingerprint(obj: dict) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def _uint8_hwc(images: torch.Tensor) -> np.ndarray:
+    return quantize(images).permute(0, 2, 3, 1).numpy()
+
+
+class _Evaluator:
+    """State of one evaluation run; `run()` does the work (see module docstring)."""
+
+    def __init__(self, predictor: Predictor, cfg: VisualEvalConfig, out_dir: Path, suite: MetricSuite | None,
+                 command: str | None, progress: bool):
+        self.p, self.cfg, self.out, self.command, self.progress = predictor, cfg, Path(out_dir), command, progress
+        metric_names = parse_metric_names(cfg.metrics)  # unknown names fail before anything loads
+        self.baselines = parse_baselines(cfg.baselines)
+        self.spec = get_dataset(cfg.dataset, root=cfg.root)
+        self.plan = make_plan(cfg.mode, cfg.horizons, self.spec.fps, cfg.fps if cfg.mode == "rollout" else None)
+        self.goals = cfg.goals()
+        self.paths = DatasetPaths(cfg.root, cfg.dataset, cfg.splits_dir)
+        self.obs, self.trajs, self.index_info = load_observations(
+            self.paths, self.plan, predictor.context_size, split=cfg.split, index=cfg.index,
+            index_stride=cfg.index_stride, max_samples=cfg.max_samples)
+        self._check_resolution()
+        self.suite = suite if suite is not None else MetricSuite(metric_names, weights=cfg.weights)
+        if tuple(self.suite.names) != metric_names:
+            raise ValueError(f"metric suite has {self.suite.names}, config asks for {metric_names}")
+        self.work = self.out / "work" / f"{cfg.dataset}_{self.plan.name}"
+        self.builder = BatchBuilder(self.spec, self.plan, self.trajs, predictor.image_size, predictor.context_size,
+                                    cfg.actions)
+        self.mean_frame = self.mean_info = None
+        if "mean_frame" in self.baselines:
+            self.mean_frame, self.mean_info = mean_training_frame(
+                self.paths, predictor.image_size, max_frames=cfg.mean_frame_max, cache_dir=self.out / "work")
+        self.streams = [vr.MODEL, *self.baselines]
+
+    def _check_resolution(self) -> None:
+        width, height = frame_size(next(iter(self.trajs.values())))
+        s = self.p.image_size
+        if width < s and height < s:
+            raise ValueError(f"dataset {self.cfg.dataset!r} frames are {width}x{height}, smaller than the "
+                             f"checkpoint's {s}x{s} input: evaluating would upsample every frame")
+
+    # ------------------------------------------------------------------ resumability
+    def _run_record(self) -> dict:
+        cfg = asdict(self.cfg)
+        for key in ("batch_size", "n_boot", "save_images", "video_samples"):  # do not change the samples
+            cfg.pop(key)
+        return {"config": cfg, "model": self.p.identity(), "uids": [o.uid for o in self.obs],
+                "metrics": self.suite.describe(), "goals": self.goals}
+
+    def _open_work_dir(self) -> None:
+        record = self._run_record()
+        fingerprint = _fingerprint(record)
+        path = self.work / "run.json"
+        if path.is_file():
+            old = json.loads(path.read_text())
+            if old.get("fingerprint") != fingerprint:
+                raise ValueError(f"{self.work} holds results of a different evaluation (config, checkpoint, samples or "
+                                 f"metric weights changed); use another --out or delete {self.work}")
+        else:
+            atomic_write_json(path, {"fingerprint": fingerprint, **record})
+
+    # ------------------------------------------------------------------ one batch
+    def _predict(self, batch: EvalBatch, keep_all: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Model images at every horizon `(B, G, H, 3, S, S)` and, if keep_all, all rollout steps."""
+        b, g, plan = len(batch.observations), self.goals, self.plan
+        x = batch.x_cond.repeat_interleave(g, dim=0)
+        keys = [f"{o.uid}|g{j}" for o in batch.observations for j in range(g)]
+        if plan.mode == "time":
+            per_h = []
+            for h, sec in enumerate(plan.horizons_s):
+                gens = sample_generators(self.cfg.seed, [f"{k}|{sec:g}s" for k in keys])
+                y = batch.y[:, h].repeat_interleave(g, dim=0)
+                per_h.append(self.p.predict_time(x, y, batch.rel_t[h].expand(b * g), gens))
+            return torch.stack(per_h, dim=1).unflatten(0, (b, g)), None
+        steps = [s - 1 for s in plan.steps]
+        keep = None if keep_all else steps
+        out = self.p.rollout(x, batch.y.repeat_interleave(g, dim=0), batch.rel_t, sample_generators(self.cfg.seed, keys), keep)
+        scored = out[:, steps] if keep_all else out
+        return scored.unflatten(0, (b, g)), (out.unflatten(0, (b, g)) if keep_all else None)
+
+    def _score(self, pred: torch.Tensor, target: torch.Tensor) -> dict[str, np.ndarray]:
+        """pred (B, G, H, 3, S, S) vs target (B, H, 3, S, S) -> {metric: (B, G, H)}."""
+        b, g, h = pred.shape[:3]
+        tgt = target.unsqueeze(1).expand(b, g, *target.shape[1:])
+        scores = self.suite.score_pairs(pred.flatten(0, 2), tgt.flatten(0, 2))
+        return {k: v.reshape(b, g, h) for k, v in scores.items()}
+
+    def _run_batch(self, batch: EvalBatch, number: int, video_uids: set[str]) -> None:
+        uids = [o.uid for o in batch.observations]
+        want_video = self.plan.mode == "rollout" and bool(video_uids.intersection(uids))
+        pred, all_steps = self._predict(batch, want_video)
+        arrays: dict[str, np.ndarray] = {"uids": np.array(uids)}
+        streams = {vr.MODEL: pred}
+        h = len(self.plan.horizons_s)
+        if "copy_last" in self.baselines:
+            streams["copy_last"] = copy_last(batch.x_cond)[:, None, None].expand(-1, 1, h, -1, -1, -1)
+        if "mean_frame" in self.baselines:
+            streams["mean_frame"] = self.mean_frame.expand(len(uids), 1, h, *self.mean_frame.shape)
+        for name, images in streams.items():
+            for metric, values in self._score(images, batch.targets).items():
+                arrays[f"metric/{name}/{metric}"] = values
+        if self.suite.fid_active:
+            b = len(uids)
+            arrays["feat/gt"] = self.suite.fid_features(batch.targets.flatten(0, 1)).reshape(b, h, -1)
+            arrays["feat/model"] = self.suite.fid_features(pred.flatten(0, 2)).reshape(b, self.goals, h, -1)
+            arrays["feat/copy_last"] = self.suite.fid_features(copy_last(batch.x_cond))
+        self._save_examples(batch, pred, all_steps, video_uids)
+        vr.write_shard(self.work / "shards", number, arrays)
+
+    def _save_examples(self, batch: EvalBatch, pred: torch.Tensor, all_steps: torch.Tensor | None,
+                       video_uids: set[str]) -> None:
+        """Keep context, GT and goal-0 predictions of the chosen observations (uint8) for the report."""
+        for i, o in enumerate(batch.observations):
+            if o.uid in video_uids:
+                if all_steps is not None:
+                    gt_all = self.builder.build([o], with_rollout_frames=True).rollout_frames[0]
+                    frames, model = gt_all, all_steps[i, 0]
+                    labels = [f"{(k + 1) / self.plan.rollout_fps:g}s" for k in range(len(gt_all))]
+                else:
+                    frames, model = batch.targets[i], pred[i, 0]
+                    labels = [f"{s:g}s" for s in self.plan.horizons_s]
+                path = self.work / "examples" / f"{o.uid.replace(':', '_')}.npz"
+                path.parent.mkdir(parents=True, exist_ok=True)
+                with atomic_path(path) as tmp, open(tmp, "wb") as f:
+                    np.savez(f, uid=np.array(o.uid), context=_uint8_hwc(batch.x_cond[i]), gt=_uint8_hwc(frames),
+                             model=_uint8_hwc(model), labels=np.array(labels))
+            if self.cfg.save_images:
+                from PIL import Image
+
+                folder = self.out / "images" / f"{self.cfg.dataset}_{self.plan.name}" / o.uid.replace(":", "_")
+                folder.mkdir(parents=True, exist_ok=True)
+                for h, sec in enumerate(self.plan.horizons_s):
+                    Image.fromarray(_uint8_hwc(batch.targets[i, h : h + 1])[0]).save(folder / f"{sec:g}s_gt.png")
+                    for g in range(pred.shape[1]):
+                        Image.fromarray(_uint8_hwc(pred[i, g, h : h + 1])[0]).save(folder / f"{sec:g}s_model_g{g}.png")
+
+    # ------------------------------------------------------------------ the run
+    def run(self) -> dict:
+        self._open_work_dir()
+        shard_dir = self.work / "shards"
+        done = vr.done_uids(vr.read_shards(shard_dir))
+        todo = [o for o in self.obs if o.uid not in done]
+        video_uids = {o.uid for o in self.obs[: self.cfg.video_samples]}
+        bs = max(1, self.cfg.batch_size)
+        n_batches = (len(todo) + bs - 1) // bs
+        if done:
+            print(f"resuming {self.work}: {len(self.obs) - len(todo)} of {len(self.obs)} observations already scored",
+                  file=sys.stderr)
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(self.obs), initial=len(self.obs) - len(todo), unit="obs", disable=not self.progress,
+                   desc=f"eval {self.cfg.dataset} {self.plan.name}", file=sys.stderr)
+        number = vr.next_shard_number(shard_dir)
+        with torch.no_grad():
+            for k in range(n_batches):
+                chunk = todo[k * bs : (k + 1) * bs]
+                self._run_batch(self.builder.build(chunk), number, video_uids)
+                number += 1
+                bar.update(len(chunk))
+        bar.close()
+        return self._finish()
+
+    def _finish(self) -> dict:
+        cfg, plan = self.cfg, self.plan
+        merged = vr.collect(vr.read_shards(self.work / "shards"), [o.uid for o in self.obs])
+        inside = plan.inside_training_length(self.p.len_traj_pred)
+        mean_feat = None
+        if self.suite.fid_active and self.mean_frame is not None:
+            mean_feat = self.suite.fid_features(self.mean_frame[None])[0]
+        results, comparisons = vr.aggregate(
+            merged, horizons_s=plan.horizons_s, inside=inside, fid=self.suite.fid_active, mean_frame_feat=mean_feat,
+            stream_names=self.streams, seed=cfg.seed, n_boot=cfg.n_boot)
+        models = {vr.MODEL: {"kind": "model", **self.p.identity(), "results": results[vr.MODEL]}}
+        for base in self.baselines:
+            entry = {"kind": "baseline", "label": BASELINE_LABELS[base], "results": results[base]}
+            if base == "mean_frame":
+                entry["mean_frame"] = asdict(self.mean_info)
+            models[base] = entry
+        out = {
+            "schema": SCHEMA,
+            "dataset": cfg.dataset,
+            "mode": plan.mode,
+            "mode_name": plan.name,
+            "split": cfg.split,
+            "dataset_fps": plan.dataset_fps,
+            "rollout_fps": plan.rollout_fps,
+            "horizons_s": list(plan.horizons_s),
+            "horizon_frames": list(plan.frame_offsets),
+            "horizon_steps": list(plan.steps),
+            "len_traj_pred": self.p.len_traj_pred,
+            "inside_training_length": inside,
+            "n_observations": len(self.obs),
+            "goals_per_obs": self.goals,
+            "index": self.index_info,
+            "metrics": self.suite.describe(),
+            "skipped_metrics": dict(self.suite.skipped),
+            "models": models,
+            "comparisons": comparisons,
+            "seeds": {"sample_seed": cfg.seed, "bootstrap_seed": cfg.seed, "n_boot": cfg.n_boot,
+                      "per_sample_generators": "sha256(seed|uid|g<goal>[|<horizon>s]) -> torch.Generator"},
+            "config": {**asdict(cfg), "goals_per_obs": self.goals},
+            "command": self.command,
+            "examples": sorted(str(p.relative_to(self.out)) for p in (self.work / "examples").glob("*.npz")),
+            "versions": _versions(),
+            "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "per_sample": vr.per_sample_block(merged, self.streams),
+        }
+        atomic_write_json(self.out / f"visual_{cfg.dataset}_{plan.name}.json", out)
+        return out
+
+
+def _versions() -> dict:
+    import platform
+
+    import arforcing
+
+    return {"arforcing": arforcing.__version__, "torch": torch.__version__, "numpy": np.__version__,
+            "python": platform.python_version()}
+
+
+def run_visual_eval(predictor: Predictor, cfg: VisualEvalConfig, out_dir: str | Path, *,
+                    suite: MetricSuite | None = None, command: str | None = None, progress: bool = True) -> dict:
+    """Evaluate `predictor` and the baselines; write and return the result dict (see module docstring).
+
+    `suite` replaces the metric suite built from `cfg.metrics` (tests inject stand-in networks).
+    """
+    return _Evaluator(predictor, cfg, Path(out_dir), suite, command, progress).run()

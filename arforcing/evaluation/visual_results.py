@@ -1,0 +1,170 @@
+"""Per-batch result shards of the visual evaluation and their aggregation into the output JSON.
+
+A shard is one `.npz` per batch, written atomically, holding for its observations every per-image
+metric of every stream (the model and each baseline) at every horizon and, when FID is active, the
+Inception features. A resumed run skips observations already in a shard; the final numbers are
+always recomputed from all shards, so an interrupted and a straight run give the same JSON.
+
+Arrays in a shard (B observations, G goal samples, H horizons, D feature dims):
+    uids (B,) str
+    metric/<stream>/<name>  (B, G, H) float64   baselines have G = 1
+    feat/gt (B, H, D), feat/model (B, G, H, D), feat/copy_last (B, D)   float32, FID only
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from arforcing.evaluation import stats
+from arforcing.metrics import METRICS
+from arforcing.utils.io import atomic_path
+
+SHARD_RE = re.compile(r"^shard_(\d{6})\.npz$")
+MODEL = "model"
+
+
+def write_shard(shard_dir: Path, number: int, arrays: dict[str, np.ndarray]) -> Path:
+    path = shard_dir / f"shard_{number:06d}.npz"
+    shard_dir.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        np.savez(f, **arrays)
+    return path
+
+
+def read_shards(shard_dir: Path) -> list[dict[str, np.ndarray]]:
+    """Every complete shard, in shard-number order (no pickles: allow_pickle=False)."""
+    if not shard_dir.is_dir():
+        return []
+    files = sorted(p for p in shard_dir.iterdir() if SHARD_RE.match(p.name))
+    out = []
+    for p in files:
+        with np.load(p, allow_pickle=False) as z:
+            out.append({k: z[k] for k in z.files})
+    return out
+
+
+def done_uids(shards: Sequence[dict[str, np.ndarray]]) -> set[str]:
+    return {str(u) for s in shards for u in s["uids"]}
+
+
+def next_shard_number(shard_dir: Path) -> int:
+    if not shard_dir.is_dir():
+        return 0
+    numbers = [int(m.group(1)) for p in shard_dir.iterdir() if (m := SHARD_RE.match(p.name))]
+    return max(numbers, default=-1) + 1
+
+
+def collect(shards: Sequence[dict[str, np.ndarray]], uids: Sequence[str]) -> dict[str, np.ndarray]:
+    """Concatenate shards and order rows as `uids` (every uid must be present exactly once)."""
+    if not shards:
+        raise ValueError("no finished samples to aggregate")
+    keys = shards[0].keys()
+    merged = {k: np.concatenate([s[k] for s in shards]) for k in keys}
+    position = {str(u): i for i, u in enumerate(merged["uids"])}
+    missing = [u for u in uids if u not in position]
+    if missing or len(position) != len(merged["uids"]):
+        raise ValueError(f"result shards are inconsistent: {len(missing)} samples missing, "
+                         f"{len(merged['uids']) - len(position)} duplicated")
+    order = np.array([position[u] for u in uids])
+    return {k: v[order] for k, v in merged.items()}
+
+
+def streams_and_metrics(merged: dict[str, np.ndarray]) -> dict[str, list[str]]:
+    out: dict[str, list[str]] = {}
+    for key in merged:
+        if key.startswith("metric/"):
+            _, stream, name = key.split("/")
+            out.setdefault(stream, []).append(name)
+    return out
+
+
+def per_unit(merged: dict[str, np.ndarray], stream: str, name: str) -> np.ndarray:
+    """(n_units, H): goal samples of one observation averaged (they share the context)."""
+    return merged[f"metric/{stream}/{name}"].mean(axis=1)
+
+
+def _fid_per_horizon(merged: dict[str, np.ndarray], stream: str, mean_frame_feat: np.ndarray | None, n_h: int) -> list:
+    from arforcing.metrics.fid import fid_from_features
+
+    real = merged["feat/gt"]  # (n, H, D)
+    n = real.shape[0]
+    rows = []
+    for h in range(n_h):
+        if stream == MODEL:
+            fake = merged["feat/model"][:, :, h].reshape(-1, real.shape[-1])
+        elif stream == "copy_last":
+            fake = merged["feat/copy_last"]
+        else:  # mean_frame: the same image for every sample
+            fake = np.repeat(mean_frame_feat[None], n, axis=0)
+        if n < 2:
+            rows.append({"mean": None, "ci_low": None, "ci_high": None, "n": int(n), "note": "FID needs >= 2 samples"})
+        else:
+            rows.append({"mean": fid_from_features(real[:, h], fake), "ci_low": None, "ci_high": None, "n": int(n)})
+    return rows
+
+
+def aggregate(
+    merged: dict[str, np.ndarray],
+    *,
+    horizons_s: Sequence[float],
+    inside: Sequence[bool] | None,
+    fid: bool,
+    mean_frame_feat: np.ndarray | None,
+    stream_names: Sequence[str],
+    seed: int,
+    n_boot: int,
+) -> tuple[dict, dict]:
+    """(results per stream, paired comparisons of the model against every baseline).
+
+    results[stream][metric] = {"per_horizon": [{horizon_s, mean, ci_low, ci_high, n}, ...],
+                               "drift_per_doubling": {...} | None, "training_length_split": {...} | None}
+    """
+    metrics_of = streams_and_metrics(merged)
+    results: dict = {}
+    for stream in stream_names:
+        results[stream] = {}
+        for name in metrics_of.get(stream, []):
+            values = per_unit(merged, stream, name)
+            rows = []
+            for h, ci in zip(horizons_s, stats.bootstrap_means(values, seed=seed, n_boot=n_boot)):
+                rows.append({"horizon_s": h, **ci.to_dict()})
+            drift = stats.drift_slope(horizons_s, values, seed=seed, n_boot=n_boot)
+            results[stream][name] = {
+                "per_horizon": rows,
+                "drift_per_doubling": drift.to_dict() if drift else None,
+                "training_length_split": stats.training_length_split(inside, values, seed=seed, n_boot=n_boot)
+                if inside is not None else None,
+            }
+        if fid:
+            rows = _fid_per_horizon(merged, stream, mean_frame_feat, len(horizons_s))
+            results[stream]["fid"] = {
+                "per_horizon": [{"horizon_s": h, **r} for h, r in zip(horizons_s, rows)],
+                "drift_per_doubling": None,
+                "training_length_split": None,
+            }
+    comparisons: dict = {}
+    if MODEL in stream_names:
+        for base in (s for s in stream_names if s != MODEL):
+            entry = {}
+            for name in metrics_of.get(MODEL, []):
+                if name not in metrics_of.get(base, []):
+                    continue
+                diffs = stats.paired_difference(per_unit(merged, MODEL, name), per_unit(merged, base, name),
+                                                seed=seed, n_boot=n_boot)
+                higher = METRICS[name].higher_is_better
+                entry[name] = [{"horizon_s": h, **stats.difference_entry(d, higher)} for h, d in zip(horizons_s, diffs)]
+            comparisons[f"{MODEL}-{base}"] = entry
+    return results, comparisons
+
+
+def per_sample_block(merged: dict[str, np.ndarray], stream_names: Sequence[str]) -> dict:
+    """Per-observation values (goal-averaged) for paired comparisons between runs."""
+    metrics_of = streams_and_metrics(merged)
+    block: dict = {"uids": [str(u) for u in merged["uids"]]}
+    for stream in stream_names:
+        block[stream] = {name: per_unit(merged, stream, name).tolist() for name in metrics_of.get(stream, [])}
+    return block
