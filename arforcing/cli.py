@@ -40,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return int(args.func(args) or 0)
-    except (CLIError, FileNotFoundError, ValueError) as err:
+    except (CLIError, FileNotFoundError, FileExistsError, ValueError) as err:
         # Expected user errors (bad paths, bad values) carry a message that names the problem.
         print(f"arforcing {args.command}: error: {err}", file=sys.stderr)
         return 2
