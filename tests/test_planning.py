@@ -224,3 +224,168 @@ def test_lpips_cost_decodes_and_chunks():
     assert max(decoded) <= 2
     other = cost(lat.flip(0), goal)
     assert (other[[0, 1, 3, 4]] > 1e-4).all()
+
+
+# ----------------------------------------------------------------------------- open-loop evaluation
+import json  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from arforcing.data.format import write_eval_index, write_split, write_trajectory  # noqa: E402
+from arforcing.data.registry import DatasetSpec, register_dataset  # noqa: E402
+from arforcing.evaluation import planning as ep  # noqa: E402
+
+
+def make_toy_dataset(root, n_traj=2, length=40, size=16, dataset="toy"):
+    """Trajectories driving forward ~1 spacing unit per frame with a slow turn; frames encode the pose."""
+    register_dataset(DatasetSpec(dataset, 0.25), root=root)
+    names = []
+    for i in range(n_traj):
+        t = np.arange(length)
+        yaw = 0.03 * t * (1 if i % 2 == 0 else -1)
+        pos = np.cumsum(0.25 * np.stack([np.cos(yaw), np.sin(yaw)], 1), axis=0)
+        frames = np.zeros((length, size, size, 3), np.uint8)
+        frames[..., 0] = (t[:, None, None] * 6) % 256
+        frames[..., 1] = np.linspace(0, 255, size)[None, None, :].astype(np.uint8)
+        frames[..., 2] = 40 * i
+        name = f"traj_{i}"
+        write_trajectory(root / dataset / name, frames, pos, yaw)
+        names.append(name)
+    write_split(root / "data_splits" / dataset / "test" / "traj_names.txt", names)
+    return names
+
+
+def tiny_planning_model(context_size=4, image_size=16, latent=8, steps=2, calls=None):
+    from arforcing.diffusion import create_diffusion
+    from arforcing.models.cdit import CDiT
+    from arforcing.planning.cem import rollout_predictor
+    from arforcing.tokenizers import get_tokenizer
+
+    torch.manual_seed(0)
+    model = CDiT(input_size=latent, context_size=context_size, patch_size=2, in_channels=3, hidden_size=32,
+                 depth=1, num_heads=2).eval()
+    for p_ in model.parameters():  # NWM's init zeroes the output layer; make predictions depend on inputs
+        torch.nn.init.normal_(p_, std=0.05)
+    inner = rollout_predictor(model, create_diffusion(""), sampler="ddim", steps=steps)
+
+    def predict(x_cond, actions, generator):
+        if calls is not None:
+            calls.append(tuple(actions.shape))
+        return inner(x_cond, actions, generator)
+
+    return ep.PlanningModel(predict, get_tokenizer("pixel", resolution=latent), image_size, context_size,
+                            (3, latent, latent), torch.device("cpu"), {"name": "tiny-test-cdit"})
+
+
+SMALL = ep.PlanEvalConfig(horizons_s=(2, 4), param="nwm", cost="latent", cem=CEMConfig(6, 2, 2, 1), seed=3)
+
+
+def test_eval_plan_end_to_end_and_resume(tmp_path):
+    make_toy_dataset(tmp_path)
+    calls = []
+    model = tiny_planning_model(calls=calls)
+    out = ep.evaluate_plan(model, tmp_path, "toy", tmp_path / "out", SMALL, limit=3, progress=False)
+    doc = json.loads((tmp_path / "out" / "plan_toy.json").read_text())
+    assert doc["schema"] == "arforcing.eval.plan/1" and doc == json.loads(json.dumps(out))
+    assert set(doc["horizons"]) == {"2", "4"}
+    h2, h4 = doc["horizons"]["2"], doc["horizons"]["4"]
+    assert (h2["frames"], h2["decisions"], h4["frames"], h4["decisions"]) == (8, 1, 16, 2)
+    assert h2["n"] == 3 and set(h2["metrics"]) == {"ate", "rpe", "pos_err", "yaw_err"}
+    assert h2["metrics"]["ate"]["ci_low"] <= h2["metrics"]["ate"]["mean"] <= h2["metrics"]["ate"]["ci_high"]
+    s = next(r for r in doc["samples"] if r["frames"] == 16)
+    assert len(s["plan"]["positions"]) == 16 and len(s["gt"]["positions"]) == 16 and len(s["final_cost"]) == 2
+    assert doc["config"]["prior"]["source"].startswith("default")
+    assert doc["index"]["source"].startswith("generated")
+    # one CEM batch (S*R*M = 12 rows) + one imagined rollout of the chosen plan per decision
+    assert calls.count((12, 8, 3)) == 3 * (1 + 2) and calls.count((1, 8, 3)) == 3 * (1 + 2)
+    # rerun: nothing is recomputed, same numbers
+    calls.clear()
+    again = ep.evaluate_plan(model, tmp_path, "toy", tmp_path / "out", SMALL, limit=3, progress=False)
+    assert calls == [] and again["samples"] == out["samples"]
+    # a different configuration is refused instead of mixed in
+    with pytest.raises(ValueError, match="different run.*config"):
+        ep.evaluate_plan(model, tmp_path, "toy", tmp_path / "out", ep.PlanEvalConfig(**{**SMALL.__dict__, "seed": 4}),
+                         limit=3, progress=False)
+
+
+def test_eval_plan_is_deterministic_and_resume_matches_fresh(tmp_path):
+    make_toy_dataset(tmp_path)
+    model = tiny_planning_model()
+    cfg = ep.PlanEvalConfig(**{**SMALL.__dict__, "horizons_s": (2,), "param": "per_step"})
+    full = ep.evaluate_plan(model, tmp_path, "toy", tmp_path / "a", cfg, limit=2, progress=False)
+    # simulate an interrupted run: only the first sample finished
+    first = ep.evaluate_plan(model, tmp_path, "toy", tmp_path / "b", cfg, limit=1, progress=False)
+    partial = json.loads((tmp_path / "b" / "plan_toy.partial.json").read_text())
+    assert len(partial["records"]) == 1 and first["samples"][0] == full["samples"][0]
+
+
+def test_eval_plan_bad_input(tmp_path):
+    names = make_toy_dataset(tmp_path)
+    model = tiny_planning_model()
+    index = tmp_path / "data_splits" / "toy" / "test" / "navigation_eval.pkl"
+    write_eval_index(index, [(names[0], 10, 8, 8), (names[1], 35, 8, 8)])  # 35 + 8 > 39
+    with pytest.raises(ValueError, match=r"entry 1 \('traj_1', curr_time 35.*frames 0..39"):
+        ep.evaluate_plan(model, tmp_path, "toy", tmp_path / "out", SMALL, progress=False)
+    write_eval_index(index, [(names[0], 1, 8, 8)])  # context of 4 frames needs curr >= 3
+    with pytest.raises(ValueError, match="context 4"):
+        ep.evaluate_plan(model, tmp_path, "toy", tmp_path / "out", SMALL, progress=False)
+    index.unlink()
+    with pytest.raises(ValueError, match="smaller than the checkpoint's 32x32"):
+        ep.evaluate_plan(tiny_planning_model(image_size=32, latent=8), tmp_path, "toy", tmp_path / "o", SMALL,
+                         progress=False)
+    with pytest.raises(ValueError, match="do not match the checkpoint"):
+        bad = tiny_planning_model()
+        bad.latent_shape = (4, 8, 8)
+        ep.evaluate_plan(bad, tmp_path, "toy", tmp_path / "o", SMALL, progress=False)
+    with pytest.raises(ValueError, match="multiple of the 8-frame"):
+        ep.evaluate_plan(model, tmp_path, "toy", tmp_path / "o", ep.PlanEvalConfig(horizons_s=(3,), cost="latent"),
+                         progress=False)
+    write_split(tmp_path / "data_splits" / "toy" / "test" / "traj_names.txt", [])
+    with pytest.raises(ValueError, match="split .* is empty"):
+        ep.evaluate_plan(model, tmp_path, "toy", tmp_path / "o", SMALL, progress=False)
+
+
+def test_eval_plan_lpips_unavailable_says_so(tmp_path, monkeypatch):
+    make_toy_dataset(tmp_path)
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "no_weights"))
+    cfg = ep.PlanEvalConfig(horizons_s=(2,), cost="lpips")
+    with pytest.raises(ValueError, match="--cost latent"):
+        ep.evaluate_plan(tiny_planning_model(), tmp_path, "toy", tmp_path / "o", cfg, progress=False)
+
+
+def test_proposals_are_ranked_and_scored(tmp_path):
+    names = make_toy_dataset(tmp_path)
+    model = tiny_planning_model()
+    fwd = np.cumsum(np.tile([[1.0, 0.0]], (8, 1)), axis=0)
+    left = np.cumsum(np.tile([[0.7, 0.7]], (8, 1)), axis=0)
+    doc = {"format": "arforcing-plan-proposals", "version": 1, "dataset": "toy",
+           "samples": [{"traj": names[0], "curr": 5, "positions": [left.tolist(), fwd.tolist()]},
+                       {"traj": names[1], "curr": 12, "positions": [fwd.tolist(), left.tolist()]}]}
+    path = tmp_path / "props.json"
+    path.write_text(json.dumps(doc))
+    out = ep.evaluate_plan(model, tmp_path, "toy", tmp_path / "out", SMALL, proposals=path, progress=False)
+    assert out["mode"] == "proposals" and list(out["horizons"]) == ["2"]
+    for rec in out["samples"]:
+        assert rec["chosen"] == int(np.argmin(rec["cost"]))
+        assert rec["metrics_oracle"]["ate"] <= min(rec["metrics"]["ate"], rec["metrics_first"]["ate"])
+    assert set(out["horizons"]["2"]) >= {"metrics", "metrics_first", "metrics_oracle"}
+    # the same file as NPZ gives the same scores
+    npz = tmp_path / "props.npz"
+    np.savez(npz, traj=np.array(names[:2]), curr=np.array([5, 12]),
+             positions=np.array([[left, fwd], [fwd, left]]))
+    out2 = ep.evaluate_plan(model, tmp_path, "toy", tmp_path / "out2", SMALL, proposals=npz, progress=False)
+    assert [r["cost"] for r in out2["samples"]] == [r["cost"] for r in out["samples"]]
+    bad = dict(doc, samples=[{"traj": names[0], "curr": 35, "positions": [fwd.tolist()]}])
+    path.write_text(json.dumps(bad))
+    with pytest.raises(ValueError, match="sample 0"):
+        ep.evaluate_plan(model, tmp_path, "toy", tmp_path / "out3", SMALL, proposals=path, progress=False)
+
+
+def test_proposal_actions_round_trip_with_per_step_poses():
+    from arforcing.planning.parameterization import proposal_actions
+
+    p = PerStepParameterization(5)
+    z = torch.tensor([[-0.05, 0.02, 0.1, 0.0, -0.03, -0.2, -0.1, 0.0, 0.05, -0.07, 0.01, 0.0, -0.02, 0.0, 0.3]])
+    pos, yaw = p.poses(z)
+    actions = proposal_actions(pos.double().numpy(), yaw.double().numpy(), DatasetSpec("x", 1.0))
+    np.testing.assert_allclose(actions[0], p.actions(z)[0].numpy(), atol=1e-5)

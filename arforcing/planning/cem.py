@@ -8,6 +8,10 @@ NWM). The plan is the final mean. All S x R x M rollouts of an iteration go thro
 engine as one batch (optionally split into chunks of `max_batch` to bound memory).
 
 Paper / NWM defaults: M = 120 candidates, E = 5 elites, R = 3 repeats, horizon 8, 1 iteration.
+
+`plan_open_loop` chains several decisions in imagination (each starts from the world model's
+rollout of the previous decision's chosen actions); `rank_proposals` scores given action
+sequences instead of searching (the paper's "NWM + NoMaD xN").
 Randomness: one explicit torch.Generator drives the candidate draws and the rollouts, so a plan
 is a function of (inputs, config, generator state).
 """
@@ -20,10 +24,31 @@ from typing import Callable
 import torch
 
 from arforcing.planning.costs import PlanningCost
-from arforcing.planning.parameterization import Parameterization, PlanPrior
+from arforcing.planning.parameterization import Parameterization, PlanPrior, compose_poses
 
 # predict(x_cond (B, K, C, h, w), actions (B, N, 3), generator) -> latents (B, N, C, h, w)
 Predictor = Callable[[torch.Tensor, torch.Tensor, torch.Generator], torch.Tensor]
+
+
+def rollout_predictor(
+    model: Callable,
+    diffusion,
+    *,
+    sampler: str = "ddim",
+    steps: int | str | None = 10,
+    eta: float = 0.0,
+    rel_t: float = 1.0 / 128.0,
+    context_update: str = "latent",
+    tokenizer=None,
+) -> Predictor:
+    """A `Predictor` backed by `arforcing.rollout.rollout` (one step = one frame: rel_t = 1/128)."""
+    from arforcing.rollout import rollout
+
+    def predict(x_cond: torch.Tensor, actions: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        return rollout(model, diffusion, x_cond, actions, rel_t, sampler=sampler, steps=steps, eta=eta,
+                       generator=generator, context_update=context_update, tokenizer=tokenizer)
+
+    return predict
 
 
 @dataclass(frozen=True)
@@ -151,3 +176,88 @@ def cem_plan(
         elite_cost=torch.stack(elite_mean),
         rollout_frames=config.iters * s * config.repeats * m * param.horizon,
     )
+
+
+@dataclass
+class OpenLoopPlan:
+    """A chained open-loop plan for S samples: positions (S, H, 2), yaw (S, H) in the start frame
+    (spacing units, radians); actions (S, H, 3) the conditioning fed per step; decision_cost
+    (S, m): best elite cost of each decision; final_cost (S, m): cost of one rollout of each chosen
+    decision against its goal; rollout_frames: predicted frames spent."""
+
+    positions: torch.Tensor
+    yaw: torch.Tensor
+    actions: torch.Tensor
+    decision_cost: torch.Tensor
+    final_cost: torch.Tensor
+    rollout_frames: int
+
+
+def plan_open_loop(
+    predict: Predictor,
+    cost: PlanningCost,
+    param: Parameterization,
+    cem: CEMConfig,
+    x_cond: torch.Tensor,
+    goals: torch.Tensor,
+    prior: PlanPrior,
+    generator: torch.Generator,
+) -> OpenLoopPlan:
+    """Chain m = goals.shape[1] decisions of `param.horizon` steps each (see module doc).
+
+    x_cond (S, K, C, h, w) real context latents; goals (S, m, ...) prepared by `cost`, goal j is
+    the target of decision j.
+    """
+    s, k = x_cond.shape[:2]
+    ctx = x_cond
+    base_pos = x_cond.new_zeros((s, 2))
+    base_yaw = x_cond.new_zeros((s,))
+    positions, yaws, actions, dec_cost, fin_cost = [], [], [], [], []
+    frames = 0
+    for j in range(goals.shape[1]):
+        res = cem_plan(predict, cost, param, ctx, goals[:, j], cem, generator, prior)
+        pos, yaw = compose_poses(base_pos, base_yaw, res.positions, res.yaw)
+        positions.append(pos)
+        yaws.append(yaw)
+        actions.append(res.actions)
+        dec_cost.append(res.best_cost[-1])
+        base_pos, base_yaw = pos[:, -1], yaw[:, -1]
+        # Imagine the chosen actions once: the next decision's context, and the chosen plan's cost.
+        pred = predict(ctx, res.actions, generator)
+        fin_cost.append(cost(pred[:, -1], goals[:, j]))
+        ctx = torch.cat((ctx, pred), dim=1)[:, -k:]
+        frames += res.rollout_frames + s * param.horizon
+    return OpenLoopPlan(
+        positions=torch.cat(positions, 1),
+        yaw=torch.cat(yaws, 1),
+        actions=torch.cat(actions, 1),
+        decision_cost=torch.stack(dec_cost, 1),
+        final_cost=torch.stack(fin_cost, 1),
+        rollout_frames=frames,
+    )
+
+
+@dataclass
+class RankedProposals:
+    """`rank_proposals` outcome for S samples with M proposals: cost (S, M) mean over repeats,
+    chosen (S,) index of the lowest cost."""
+
+    cost: torch.Tensor
+    chosen: torch.Tensor
+    rollout_frames: int
+
+
+def rank_proposals(
+    predict: Predictor,
+    cost: PlanningCost,
+    x_cond: torch.Tensor,
+    goal: torch.Tensor,
+    actions: torch.Tensor,
+    repeats: int,
+    generator: torch.Generator,
+    max_batch: int | None = None,
+) -> RankedProposals:
+    """Score M given action sequences per sample, actions (S, M, N, 3), against goal (S, ...)."""
+    c = score_candidates(predict, cost, x_cond, goal, actions, repeats, generator, max_batch)
+    s, m, n = actions.shape[:3]
+    return RankedProposals(cost=c, chosen=torch.argmin(c, dim=1), rollout_frames=s * m * n * repeats)

@@ -25,6 +25,8 @@ class PlanningCost(ABC):
     """Per-candidate terminal cost; see module doc."""
 
     name: str
+    uses_images = False  # True: prefer `goal_from_image` with the real goal frame
+    source = "weight-free"  # what the cost's numbers come from (recorded in outputs)
 
     @abstractmethod
     def goal_from_latent(self, latent: torch.Tensor) -> torch.Tensor:
@@ -54,6 +56,8 @@ class LatentMSECost(PlanningCost):
 
 
 class LPIPSCost(PlanningCost):
+    uses_images = True  # goals come from the real goal image when one is at hand (as NWM)
+
     """LPIPS(decode(pred), goal image), batched in chunks of `batch_size` to bound memory.
 
     `network(a, b)` takes two image batches in [-1, 1] and returns per-pair distances of any shape
@@ -68,10 +72,12 @@ class LPIPSCost(PlanningCost):
         network: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
         decode: Callable[[torch.Tensor], torch.Tensor],
         batch_size: int = 64,
+        source: str = "unspecified LPIPS network",
     ) -> None:
         self.network = network
         self.decode = decode
         self.batch_size = int(batch_size)
+        self.source = source
 
     def _decode(self, latent: torch.Tensor) -> torch.Tensor:
         chunks = [self.decode(c).clamp(-1.0, 1.0) for c in latent.split(self.batch_size)]
@@ -89,8 +95,42 @@ class LPIPSCost(PlanningCost):
             pred_img = self._decode(lat)
             if pred_img.shape != img.shape:
                 raise ValueError(f"lpips cost: decoded {tuple(pred_img.shape)} vs goal {tuple(img.shape)}")
-            out.append(self.network(pred_img, img.to(pred_img)).reshape(len(lat), -1).mean(dim=1).float())
+            dist = self.network(pred_img, img.to(pred_img))
+            out.append(dist.reshape(len(lat), -1).mean(dim=1).to(pred_latent.device, torch.float32))
         return torch.cat(out)
 
 
 COST_NAMES = ("lpips", "latent")
+
+
+def build_cost(
+    name: str,
+    *,
+    decode: Callable[[torch.Tensor], torch.Tensor] | None = None,
+    alexnet_weights: str | None = None,
+    device: str | torch.device = "cpu",
+    lpips_module: torch.nn.Module | None = None,
+    batch_size: int = 64,
+) -> PlanningCost:
+    """The cost `name` ("lpips" | "latent"). LPIPS needs the tokenizer's `decode` and the AlexNet
+    trunk weights (offline: `alexnet_weights` or the torch hub cache, see arforcing.metrics);
+    without them this raises `CostUnavailableError` saying how to provide them or to use `latent`.
+    `lpips_module` injects a stand-in network (tests)."""
+    if name == "latent":
+        return LatentMSECost()
+    if name != "lpips":
+        raise ValueError(f"unknown planning cost {name!r}; expected one of {', '.join(COST_NAMES)}")
+    if decode is None:
+        raise ValueError("the lpips cost needs the tokenizer's decode to turn predicted latents into images")
+    from arforcing.metrics.perceptual import ALEXNET_FILE, LPIPSMetric, MetricUnavailable, resolve_weights_file
+
+    if lpips_module is not None:
+        metric, source = LPIPSMetric(lpips_module, device), "stand-in module (not real LPIPS)"
+    else:
+        try:
+            path = resolve_weights_file(alexnet_weights, ALEXNET_FILE, "LPIPS AlexNet", "--alexnet-weights")
+        except MetricUnavailable as err:
+            raise CostUnavailableError(f"the LPIPS planning cost is unavailable: {err}; or plan with the "
+                                       "weight-free latent distance: --cost latent") from err
+        metric, source = LPIPSMetric.from_alexnet_file(path, device), f"lpips v0.1 alex, trunk {path}"
+    return LPIPSCost(metric, decode, batch_size, source)

@@ -21,17 +21,24 @@ space, so pi is applied exactly once, in candidates and in the final plan alike.
 of `arforcing.data.actions.step_actions`: action k = pose k in the frame of pose k-1, xy divided
 by the spacing and min-max normalised, yaw the heading change in radians. Its poses are the SE(2)
 composition of the steps.
+
+External proposals (`load_proposals`, `proposal_actions`) are plans given as explicit poses, e.g.
+NoMaD samples to be ranked by the world model; they are converted to per-step actions in the same
+training convention.
 """
 
 from __future__ import annotations
 
+import json
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from pathlib import Path
 
+import numpy as np
 import torch
 
-from arforcing.data.actions import normalize_xy, nwm_plan_deltas, unnormalize_xy
+from arforcing.data.actions import normalize_xy, nwm_plan_deltas, step_actions, unnormalize_xy
 from arforcing.data.registry import ACTION_MAX, ACTION_MIN, DatasetSpec
 
 # NWM's per-dataset CEM initialisation (config/data_hyperparams_plan.yaml in NWM): mean and std of
@@ -201,3 +208,96 @@ def get_parameterization(name: str, horizon: int, spec: DatasetSpec | None = Non
     if name not in PARAMETERIZATIONS:
         raise ValueError(f"unknown parameterisation {name!r}; expected one of {sorted(PARAMETERIZATIONS)}")
     return PARAMETERIZATIONS[name](horizon, spec)
+
+
+# ----------------------------------------------------------------------------- external proposals
+PROPOSALS_FORMAT = "arforcing-plan-proposals"
+
+
+@dataclass
+class Proposals:
+    """Candidate trajectories for P samples (trajectory `trajs[i]`, context ending at frame
+    `currs[i]`): positions (P, M, N, 2) spacing units and yaw (P, M, N) radians, in the robot frame
+    at `curr` (x forward, y left), poses of frames curr+1..curr+N."""
+
+    trajs: list[str]
+    currs: list[int]
+    positions: np.ndarray
+    yaw: np.ndarray
+    yaw_given: bool
+
+
+def _heading_yaw(positions: np.ndarray) -> np.ndarray:
+    """Yaw of each pose = heading of the segment that reaches it (kept through zero-length steps)."""
+    prev = np.concatenate([np.zeros_like(positions[..., :1, :]), positions[..., :-1, :]], axis=-2)
+    d = positions - prev
+    yaw = np.arctan2(d[..., 1], d[..., 0])
+    still = np.hypot(d[..., 0], d[..., 1]) < 1e-9
+    for k in range(yaw.shape[-1]):
+        before = yaw[..., k - 1] if k else np.zeros_like(yaw[..., 0])
+        yaw[..., k] = np.where(still[..., k], before, yaw[..., k])
+    return yaw
+
+
+def load_proposals(path: str | Path, dataset: str | None = None) -> Proposals:
+    """Read candidate trajectories from JSON or NPZ.
+
+    JSON: {"format": "arforcing-plan-proposals", "version": 1, "dataset": NAME (optional),
+           "samples": [{"traj": NAME, "curr": T, "positions": [[[x, y] x N] x M], "yaw": [[.. N] x M]}]}
+    NPZ:  traj (P,) str, curr (P,) int, positions (P, M, N, 2), optional yaw (P, M, N).
+    `yaw` is optional; without it each pose faces along the segment that reaches it. Every sample
+    must have the same M and N.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: proposals file does not exist")
+    if path.suffix == ".npz":
+        with np.load(path, allow_pickle=False) as z:
+            missing = [k for k in ("traj", "curr", "positions") if k not in z]
+            if missing:
+                raise ValueError(f"{path}: missing array(s) {missing}; expected traj, curr, positions[, yaw]")
+            trajs, currs = [str(t) for t in z["traj"]], [int(c) for c in z["curr"]]
+            pos = np.asarray(z["positions"], dtype=np.float64)
+            yaw = np.asarray(z["yaw"], dtype=np.float64) if "yaw" in z else None
+    else:
+        try:
+            doc = json.loads(path.read_text())
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{path}: not valid JSON ({err})") from err
+        if not isinstance(doc, dict) or doc.get("format") != PROPOSALS_FORMAT or doc.get("version") != 1:
+            raise ValueError(f"{path}: expected {{'format': {PROPOSALS_FORMAT!r}, 'version': 1, 'samples': [...]}}")
+        if dataset is not None and doc.get("dataset", dataset) != dataset:
+            raise ValueError(f"{path}: proposals are for dataset {doc['dataset']!r}, evaluating {dataset!r}")
+        samples = doc.get("samples")
+        if not isinstance(samples, list) or not samples:
+            raise ValueError(f"{path}: 'samples' must be a non-empty list")
+        try:
+            trajs = [str(s["traj"]) for s in samples]
+            currs = [int(s["curr"]) for s in samples]
+            pos = np.asarray([s["positions"] for s in samples], dtype=np.float64)
+            has_yaw = ["yaw" in s for s in samples]
+            if any(has_yaw) and not all(has_yaw):
+                raise ValueError("give 'yaw' for every sample or for none")
+            yaw = np.asarray([s["yaw"] for s in samples], dtype=np.float64) if all(has_yaw) else None
+        except (KeyError, TypeError, ValueError) as err:
+            raise ValueError(f"{path}: bad sample ({err}); each needs traj, curr, positions (M, N, 2) of equal M, N") from err
+    if pos.ndim != 4 or pos.shape[-1] != 2 or pos.shape[0] != len(trajs) or len(currs) != len(trajs):
+        raise ValueError(f"{path}: positions have shape {pos.shape}, expected (P={len(trajs)}, M, N, 2)")
+    if yaw is not None and yaw.shape != pos.shape[:3]:
+        raise ValueError(f"{path}: yaw has shape {yaw.shape}, expected {pos.shape[:3]}")
+    if not np.isfinite(pos).all() or (yaw is not None and not np.isfinite(yaw).all()):
+        raise ValueError(f"{path}: proposals contain NaN or inf")
+    return Proposals(trajs, currs, pos, yaw if yaw is not None else _heading_yaw(pos), yaw is not None)
+
+
+def proposal_actions(positions: np.ndarray, yaw: np.ndarray, spec: DatasetSpec) -> np.ndarray:
+    """Poses (..., N, 2) / (..., N) in spacing units -> per-step actions (..., N, 3) in the
+    training convention (`step_actions`: pose k in the frame of pose k-1, normalised)."""
+    flat_p = positions.reshape(-1, *positions.shape[-2:])
+    flat_y = yaw.reshape(-1, yaw.shape[-1])
+    out = []
+    for p, y in zip(flat_p, flat_y):
+        p0 = np.concatenate([np.zeros((1, 2)), p])
+        y0 = np.concatenate([np.zeros(1), y])
+        out.append(step_actions(p0, y0, 1.0, spec))  # already in spacing units: spacing 1
+    return np.stack(out).reshape(*positions.shape[:-1], 3)
