@@ -1,0 +1,105 @@
+"""Closed-loop planning in the embedded world (tiny world, tiny CDiT, latent cost)."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from arforcing.evaluation import closed_loop as cl
+from arforcing.planning.cem import CEMConfig
+from arforcing.planning.parameterization import PlanPrior, plan_prior
+from test_planning import make_toy_dataset, tiny_planning_model
+
+DATASET = "world_office"
+
+
+@pytest.fixture(scope="module")
+def world_root(tmp_path_factory):
+    from arforcing.world.generate import GenerateConfig, generate
+
+    root = tmp_path_factory.mktemp("world")
+    generate(GenerateConfig(out=root, preset="smoke", envs=(DATASET,), trajectories=3, frames=40, size=24,
+                            progress=False))
+    return root
+
+
+CFG = cl.ClosedLoopConfig(goals_s=(2, 4), episodes=2, execute=8, budget_factor=1.5, cost="latent",
+                          cem=CEMConfig(6, 2, 1, 1), seed=1)
+
+
+def test_closed_loop_end_to_end_and_resume(world_root, tmp_path):
+    calls = []
+    model = tiny_planning_model(calls=calls)
+    out = cl.evaluate_closed_loop(model, world_root, DATASET, tmp_path, CFG, progress=False)
+    doc = json.loads((tmp_path / f"closed_loop_{DATASET}.json").read_text())
+    assert doc["schema"] == "arforcing.eval.closed_loop/1" and doc == json.loads(json.dumps(out))
+    assert set(doc["goals"]) == {"2", "4"}
+    g2 = doc["goals"]["2"]
+    assert g2["goal_frames"] == 8 and g2["n"] == 2
+    assert set(g2["metrics"]) == {"success", "spl", "final_dist", "final_yaw_err", "collisions"}
+    for ep in doc["episodes"]:
+        m = ep["metrics"]
+        assert m["success"] in (0.0, 1.0) and 0.0 <= m["spl"] <= m["success"] + 1e-12
+        assert m["final_dist"] >= 0 and 0 <= m["final_yaw_err"] <= math.pi
+        assert 1 <= ep["steps"] <= ep["budget"] == math.ceil(1.5 * ep["goal_frames"])
+        assert len(ep["driven"]) == ep["steps"] + 1 and ep["driven"][0] == [0.0, 0.0, 0.0]
+        assert len(ep["reference"]) == ep["goal_frames"] + 1
+        # every decision is one CEM batch of 6 candidates x 1 repeat, 8 steps
+        assert ep["decisions"] == math.ceil(ep["steps"] / 8) or m["success"] == 1.0
+    assert len(calls) == sum(ep["decisions"] for ep in doc["episodes"])
+    calls.clear()
+    again = cl.evaluate_closed_loop(model, world_root, DATASET, tmp_path, CFG, progress=False)
+    assert calls == [] and again["episodes"] == out["episodes"]
+
+
+def test_executed_motion_follows_the_plan(world_root):
+    """With a zero-spread prior every candidate is the mean: one spacing unit straight ahead per
+    step, so each executed step moves the robot exactly one unit unless it hit a wall."""
+    world_for = cl.world_factory_for(world_root, DATASET)
+    from arforcing.data.format import DatasetPaths
+    from arforcing.evaluation.planning import split_trajectories
+    from arforcing.planning.costs import LatentMSECost
+
+    trajs = split_trajectories(DatasetPaths(world_root, DATASET), "test")
+    name = next(iter(trajs))
+    ep = cl.Episode(0, name, 3, 16)
+    prior = plan_prior("unknown")
+    prior = PlanPrior(prior.mean, (0.0, 0.0, 0.0))
+    cfg = cl.ClosedLoopConfig(goals_s=(4,), execute=4, budget_factor=0.5, cost="latent", cem=CEMConfig(3, 2, 1, 1))
+    rec = cl.run_episode(world_for(name), tiny_planning_model(), LatentMSECost(), cfg, prior, ep, trajs[name],
+                         torch.Generator().manual_seed(0))
+    driven = np.array(rec["driven"])
+    assert rec["steps"] == 8 and rec["decisions"] == 2
+    steps = np.linalg.norm(np.diff(driven[:, :2], axis=0), axis=1)
+    if rec["metrics"]["collisions"] == 0:
+        np.testing.assert_allclose(steps, 1.0, atol=1e-6)
+        np.testing.assert_allclose(driven[:, 2], 0.0, atol=1e-6)  # straight: heading unchanged
+        np.testing.assert_allclose(driven[-1, :2], [8.0, 0.0], atol=1e-6)
+    else:
+        assert (steps <= 1.0 + 1e-6).all()
+    assert rec["path_length"] == pytest.approx(steps.sum(), abs=1e-5)
+
+
+def test_episode_selection_is_reproducible(world_root):
+    from arforcing.data.format import DatasetPaths
+    from arforcing.evaluation.planning import split_trajectories
+
+    trajs = split_trajectories(DatasetPaths(world_root, DATASET), "test")
+    a = cl.select_episodes(trajs, 16, 3, 4, seed=0)
+    assert a == cl.select_episodes(trajs, 16, 3, 4, seed=0) and len(a) == 3
+    assert all(3 <= e.start and e.start + 16 < trajs[e.traj].n_frames for e in a)
+    assert cl.select_episodes(trajs, 16, 3, 4, seed=1) != a
+    assert cl.select_episodes(trajs, 100, 3, 4, seed=0) == []
+
+
+def test_closed_loop_bad_input(world_root, tmp_path):
+    make_toy_dataset(tmp_path)  # a dataset in the format, but not made by the world generator
+    with pytest.raises(FileNotFoundError, match="world generate"):
+        cl.evaluate_closed_loop(tiny_planning_model(), tmp_path, "toy", tmp_path / "o", CFG, progress=False)
+    with pytest.raises(ValueError, match="execute must be in 1..8"):
+        cl.ClosedLoopConfig(execute=9)
+    with pytest.raises(ValueError, match="smaller than the checkpoint's 64x64"):
+        cl.evaluate_closed_loop(tiny_planning_model(image_size=64), world_root, DATASET, tmp_path / "o", CFG,
+                                progress=False)
