@@ -1,0 +1,183 @@
+"""Rollout throughput: frames per second of a 16-frame autoregressive rollout with a small CDiT.
+
+    python benchmarks/rollout.py            # table
+    python benchmarks/rollout.py --json     # one JSON object per configuration
+
+Configurations: sampler DDPM-250, DDIM-25, DDIM-10 x batch 1 and 120 (120 = the planning
+candidates NWM rolls out at once). Each reports frames/s (batch x frames / wall time), the
+share of the wall time spent inside the model (forward + context embedding) and how many
+frames were timed: runs above `--max-sample-forwards` (batch x steps x frames) time fewer frames
+than 16 so the default run stays within a few minutes on a 2-core CPU; every frame costs the
+same, so frames/s is unaffected apart from noise.
+
+Default model: CDiT-N/2 (depth 2, width 64) on 4x8x8 latents with 4 context frames, random
+weights (speed does not depend on the values). `--model CDiT-T/2` etc. for other sizes.
+With CUDA available it also measures CDiT-XL/2 (4 context frames, 4x28x28) forward throughput
+in bf16 autocast and its model FLOP utilisation (346.1 GFLOPs per forward per frame, from
+tests/fixtures/nwm_cdit_sizes.json).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+
+import torch
+
+from arforcing.diffusion import create_diffusion
+from arforcing.models import CDiT_models
+from arforcing.rollout import rollout
+
+CONFIGS = [("ddpm", 250), ("ddim", 25), ("ddim", 10)]
+XL_GFLOPS_PER_FORWARD = 346.1
+# Dense bf16 tensor-core peaks (no sparsity), by device-name substring, first match wins.
+BF16_PEAK_TFLOPS = [("H100 PCIe", 756.0), ("H100", 989.0), ("H200", 989.0), ("A100", 312.0), ("L40S", 362.0)]
+
+
+class TimedModel:
+    """Wraps a model and accumulates the wall time spent in it (forward and embed_context).
+
+    On CUDA it synchronises around every call so the times are real; this costs a little
+    throughput, so the frames/s of a run with timing on is a lower bound.
+    """
+
+    def __init__(self, model: torch.nn.Module, sync: bool):
+        self.model, self.sync, self.seconds = model, sync, 0.0
+        if hasattr(model, "embed_context"):
+            self.embed_context = self._embed_context  # expose the context API only if the model has it
+
+    def _timed(self, fn, *args, **kwargs):
+        if self.sync:
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        out = fn(*args, **kwargs)
+        if self.sync:
+            torch.cuda.synchronize()
+        self.seconds += time.perf_counter() - t0
+        return out
+
+    def _embed_context(self, x_cond):
+        return self._timed(self.model.embed_context, x_cond)
+
+    def forward(self, x, t, **kwargs):
+        return self._timed(self.model, x, t, **kwargs)
+
+    __call__ = forward
+
+
+def bench_rollout(model, diffusion, *, sampler, steps, batch, frames, context, latent, device, seed=0) -> dict:
+    c, h, w = latent
+    g = torch.Generator().manual_seed(seed)
+    x_cond = torch.randn(batch, context, c, h, w, generator=g).to(device)
+    actions = (torch.rand(batch, frames, 3, generator=g) * 2 - 1).to(device)
+    timed = TimedModel(model, sync=device.type == "cuda")
+    # Warm-up: one frame on a 2-step chain (allocations, kernel selection).
+    rollout(model, diffusion, x_cond, actions[:, :1], 1 / 128, sampler=sampler, steps=2, generator=g)
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    t0 = time.perf_counter()
+    rollout(timed, diffusion, x_cond, actions, 1 / 128, sampler=sampler, steps=steps,
+            generator=torch.Generator().manual_seed(seed), return_all=False)
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    wall = time.perf_counter() - t0
+    return {
+        "sampler": sampler,
+        "steps": steps,
+        "batch": batch,
+        "frames_per_s": batch * frames / wall,
+        "timed_frames": frames,
+        "seconds": wall,
+        "model_share": timed.seconds / wall,
+        "ms_per_denoising_step": 1000 * wall / (frames * steps),
+    }
+
+
+def bench_xl_cuda(batch: int, iters: int) -> dict:
+    """CDiT-XL/2 forward throughput under bf16 autocast and its MFU."""
+    device = torch.device("cuda")
+    model = CDiT_models["CDiT-XL/2"](context_size=4, input_size=28, in_channels=4).to(device).eval()
+    x = torch.randn(batch, 4, 28, 28, device=device)
+    x_cond = torch.randn(batch, 4, 4, 28, 28, device=device)
+    t = torch.randint(0, 1000, (batch,), device=device)
+    y = torch.rand(batch, 3, device=device)
+    rel_t = torch.full((batch,), 1 / 128, device=device)
+    with torch.no_grad(), torch.autocast("cuda", dtype=torch.bfloat16):
+        for _ in range(3):
+            model(x, t, y, x_cond, rel_t)
+        torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        for _ in range(iters):
+            model(x, t, y, x_cond, rel_t)
+        torch.cuda.synchronize()
+    wall = time.perf_counter() - t0
+    per_s = batch * iters / wall
+    achieved = per_s * XL_GFLOPS_PER_FORWARD / 1000.0
+    name = torch.cuda.get_device_name(device)
+    peak = next((p for key, p in BF16_PEAK_TFLOPS if key in name), None)
+    return {
+        "sampler": "forward-only", "steps": 1, "batch": batch, "frames_per_s": per_s,
+        "model": "CDiT-XL/2", "dtype": "bf16-autocast", "device": name,
+        "achieved_tflops": achieved, "peak_bf16_tflops": peak,
+        "mfu": achieved / peak if peak else None,
+    }
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--json", action="store_true", help="one JSON object per configuration")
+    parser.add_argument("--model", default="CDiT-N/2", help="CDiT registry name (default CDiT-N/2)")
+    parser.add_argument("--latent", default="4x8x8", help="latent C x H x W (square), default 4x8x8")
+    parser.add_argument("--context", type=int, default=4, help="context frames (NWM: 4)")
+    parser.add_argument("--frames", type=int, default=16, help="rollout length")
+    parser.add_argument("--batches", default="1,120", help="comma list of batch sizes")
+    parser.add_argument("--max-sample-forwards", type=int, default=120_000,
+                        help="cap on batch x steps x frames per configuration (fewer frames are timed above it)")
+    parser.add_argument("--device", default="cpu", help="device for the small-model rollouts")
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    parser.add_argument("--xl-batch", type=int, default=32, help="CDiT-XL/2 forward batch on CUDA")
+    args = parser.parse_args(argv)
+
+    torch.set_num_threads(args.threads)
+    c, h, w = (int(v) for v in args.latent.lower().split("x"))
+    if h != w:
+        raise SystemExit(f"--latent {args.latent}: CDiT latents are square")
+    device = torch.device(args.device)
+    model = CDiT_models[args.model](input_size=h, context_size=args.context, in_channels=c,
+                                    generator=torch.Generator().manual_seed(0)).to(device).eval()
+    diffusion = create_diffusion("")
+    header = {"model": args.model, "latent": [c, h, w], "context": args.context, "device": str(device),
+              "threads": torch.get_num_threads(), "torch": torch.__version__, "machine": platform.machine()}
+    if not args.json:
+        print(f"# {header}")
+        print(f"{'sampler':>8} {'steps':>5} {'batch':>5} {'frames/s':>10} {'model%':>7} {'frames':>6} {'ms/step':>8}")
+    for batch in (int(b) for b in args.batches.split(",")):
+        for sampler, steps in CONFIGS:
+            frames = max(1, min(args.frames, args.max_sample_forwards // (batch * steps)))
+            r = bench_rollout(model, diffusion, sampler=sampler, steps=steps, batch=batch, frames=frames,
+                              context=args.context, latent=(c, h, w), device=device)
+            r.update(header, rollout_frames=args.frames)
+            if args.json:
+                print(json.dumps(r), flush=True)
+            else:
+                print(f"{sampler:>8} {steps:>5} {batch:>5} {r['frames_per_s']:>10.2f} {100 * r['model_share']:>6.1f}% "
+                      f"{frames:>6} {r['ms_per_denoising_step']:>8.2f}", flush=True)
+    if torch.cuda.is_available():
+        r = bench_xl_cuda(args.xl_batch, iters=10)
+        if args.json:
+            print(json.dumps(r), flush=True)
+        else:
+            mfu = f"{100 * r['mfu']:.1f}%" if r["mfu"] is not None else "n/a (unknown peak)"
+            print(f"CDiT-XL/2 bf16 forward on {r['device']}: {r['frames_per_s']:.1f} frames/s at batch "
+                  f"{r['batch']}, {r['achieved_tflops']:.1f} TFLOP/s, MFU {mfu}")
+    else:
+        print("CUDA is unavailable: CDiT-XL/2 bf16 throughput / MFU not measured.",
+              file=sys.stderr if args.json else sys.stdout)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
