@@ -208,7 +208,9 @@ class Renderer:
         dp = np.concatenate([dx, dy])
         dq = np.concatenate([dy, dx])
         pos = dp > 0
-        inv = 1.0 / np.where(np.abs(dp) < 1e-12, 1e-12, dp)
+        # A ray parallel to the lines never crosses them: a tiny direction *with the sign of the
+        # step* puts every crossing far ahead (t ~ +1e12), never behind the camera.
+        inv = 1.0 / np.where(np.abs(dp) < 1e-12, np.where(pos, 1e-12, -1e-12), dp)
         first = np.floor(p) + pos  # the first grid line ahead along p
         lines = first[:, None] + self._k * np.where(pos, 1.0, -1.0)[:, None]  # (2W, K)
         t = (lines - p[:, None]) * inv[:, None]

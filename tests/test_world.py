@@ -1,0 +1,224 @@
+"""The embedded world: renderer geometry, layouts, driver behaviour, simulator API."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from arforcing.data.actions import step_actions
+from arforcing.world.drive import Driver, RoutePlanner, wrap
+from arforcing.world.layout import STYLES, LayoutConfig, generate_layout
+from arforcing.world.presets import ENVIRONMENTS, HELDOUT_ENVS, TRAIN_ENVS, get_env
+from arforcing.world.render import Camera, Lighting, Renderer
+from arforcing.world.sim import World, goal_reached
+from arforcing.world.textures import TextureSet
+
+
+def _flat_textures(t: int = 8) -> TextureSet:
+    """Uniform colours: walls red, floor green, ceiling blue (no texture, to measure geometry)."""
+    def fill(c):
+        return np.broadcast_to(np.asarray(c, np.float32), (t, t, 3)).copy()
+    return TextureSet("flat", fill((1, 0, 0))[None], fill((1, 1, 0))[None], fill((0, 1, 0)), fill((0, 0, 1)),
+                      "texture", 1.0, 1.0)
+
+
+def _room(n: int = 12) -> np.ndarray:
+    grid = np.zeros((n, n), np.int32)
+    grid[[0, -1], :] = 1
+    grid[:, [0, -1]] = 1
+    return grid
+
+
+NO_FOG = Lighting(fog_color=(0, 0, 0), fog_distance=1e9, brightness=1.0, side_contrast=0.0)
+
+
+# ----------------------------------------------------------------------------------- renderer
+
+
+@pytest.mark.parametrize("dist", [1.5, 3.0, 6.0])
+def test_wall_height_matches_perspective_projection(dist):
+    # Camera at x = 11 - dist facing +x towards the wall face at x = 11 (the east border).
+    cam = Camera(width=33, height=96, fov_deg=90, supersample=1, eye_height=0.4)
+    r = Renderer(_room(), _flat_textures(), cam, NO_FOG, wall_height=1.0)
+    frame = r.render(11.0 - dist, 6.0, 0.0)
+    column = frame[:, 16].astype(int)
+    red_rows = np.flatnonzero((column[:, 0] > 200) & (column[:, 1] < 50))
+    focal = (33 / 2) / np.tan(np.radians(45))
+    offs = np.arange(96) + 0.5 - 48
+    expected = np.flatnonzero((offs / focal >= -(1.0 - 0.4) / dist) & (offs / focal <= 0.4 / dist))
+    assert abs(len(red_rows) - len(expected)) <= 1
+    assert abs(red_rows.min() - expected.min()) <= 1 and abs(red_rows.max() - expected.max()) <= 1
+    # Below the wall is floor (green), above it ceiling (blue).
+    assert column[-1, 1] > 200 and column[-1, 0] < 50
+    assert column[0, 2] > 200 and column[0, 0] < 50
+
+
+def test_render_is_deterministic_and_shaped():
+    env = get_env("world_office")
+    w = World(env, size=24)
+    pose = np.array([*w.planner.points[10], 0.7])
+    a, b = w.render(pose), w.render(pose.copy())
+    assert a.dtype == np.uint8 and a.shape == (24, 32, 3)
+    assert np.array_equal(a, b)
+    turned = w.render(pose + [0, 0, 0.3])
+    assert np.abs(turned.astype(int) - a).mean() > 2  # turning changes the view
+
+
+def test_turning_shifts_the_image_sideways():
+    # A small left turn moves image content to the right: compare against shifted copies.
+    w = World("world_garden", size=48, supersample=1)
+    pose = np.array([*w.planner.points[len(w.planner.points) // 2], 0.3])
+    a = w.render(pose).astype(float)
+    focal = (64 / 2) / np.tan(np.radians(45))
+    dyaw = np.arctan(4 / focal)  # ~4 px at the centre
+    b = w.render(pose + [0, 0, dyaw]).astype(float)
+    err = {s: np.abs(b[:, 8 + s: 56 + s] - a[:, 8:56]).mean() for s in range(-6, 7)}
+    assert min(err, key=err.get) in (3, 4, 5)
+
+
+def test_camera_validation():
+    with pytest.raises(ValueError, match="fov"):
+        Camera(fov_deg=200)
+    with pytest.raises(ValueError, match="supersample"):
+        Camera(supersample=3)
+    with pytest.raises(ValueError, match="grid"):
+        Renderer(np.full((5, 5), 9), _flat_textures(), Camera(), NO_FOG)
+
+
+# ------------------------------------------------------------------------------------ layouts
+
+
+@pytest.mark.parametrize("style", STYLES)
+def test_layouts_are_enclosed_connected_and_seeded(style):
+    from scipy import ndimage
+
+    cfg = LayoutConfig(style, 22, 20, n_landmarks=5)
+    lay = generate_layout(cfg, np.random.default_rng(3), n_walls=3, n_landmarks=5)
+    again = generate_layout(cfg, np.random.default_rng(3), n_walls=3, n_landmarks=5)
+    other = generate_layout(cfg, np.random.default_rng(4), n_walls=3, n_landmarks=5)
+    g = lay.grid
+    assert g.shape == (20, 22) and np.array_equal(g, again.grid) and not np.array_equal(g, other.grid)
+    assert (g[[0, -1], :] > 0).all() and (g[:, [0, -1]] > 0).all()
+    assert ndimage.label(g == 0)[1] == 1  # one connected free region
+    assert 0.25 < (g == 0).mean() < 0.9
+    landmarks = g[g > 3]
+    assert len(landmarks) == len(np.unique(landmarks)) >= 3  # distinct, each used once
+
+
+def test_clearance_is_exact_distance_to_nearest_wall():
+    lay = generate_layout(LayoutConfig("maze", 16, 16), np.random.default_rng(0), 2, 2)
+    pts = np.random.default_rng(1).uniform(0.5, 15.5, (200, 2))
+    solid = np.argwhere(lay.grid > 0)  # (iy, ix)
+    gx = np.maximum(np.abs(solid[None, :, 1] + 0.5 - pts[:, :1]) - 0.5, 0)
+    gy = np.maximum(np.abs(solid[None, :, 0] + 0.5 - pts[:, 1:]) - 0.5, 0)
+    brute = np.minimum(np.hypot(gx, gy).min(axis=1), 2.0)
+    np.testing.assert_allclose(lay.clearance(pts), brute, atol=1e-12)
+
+
+# ------------------------------------------------------------------------------------- driver
+
+
+@pytest.mark.parametrize("name", list(ENVIRONMENTS))
+def test_driver_moves_like_a_robot(name):
+    w = World(name, size=24, seed=1)
+    m = w.env.motion
+    pos, yaw = Driver(w.planner, m, np.random.default_rng(7)).run(160)
+    again = Driver(w.planner, m, np.random.default_rng(7)).run(160)
+    assert np.array_equal(pos, again[0]) and np.array_equal(yaw, again[1])
+    assert (w.layout.clearance(pos) >= m.radius - 1e-9).all()  # never touches a wall
+    poses = np.concatenate([pos, yaw[:, None]], axis=1)
+    rel = np.array([w.relative_action(a, b) for a, b in zip(poses[:-1], poses[1:])])  # spacing units
+    assert (rel[:, 0] >= -1e-9).all()  # never backwards
+    assert np.abs(rel[:, 1]).max() < 0.2 * np.abs(rel[:, 0]).max()  # no sideways motion
+    assert np.abs(rel[:, 2]).max() <= m.max_turn + 1e-9  # bounded turn rate ...
+    assert np.abs(np.diff(rel[:, 2])).max() <= 2 * m.turn_accel + 6 * m.turn_noise  # ... changing smoothly
+    step = np.linalg.norm(np.diff(pos, axis=0), axis=1)
+    assert 0.7 * m.step < step.mean() < 1.1 * m.step
+    assert (step < 1e-9).mean() < 0.1 and step.std() > 0.02 * m.step  # mostly moving, speed noise
+
+
+def test_driver_revisits_places():
+    # Long trajectories loop back: some pose comes within 1 m of one >= 60 frames earlier.
+    w = World("world_garden", size=24, seed=2)
+    hits = 0
+    for s in range(4):
+        pos, _ = Driver(w.planner, w.env.motion, np.random.default_rng(s)).run(240)
+        d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+        far_in_time = np.abs(np.arange(240)[:, None] - np.arange(240)[None]) >= 60
+        hits += bool((d[far_in_time] < 1.0).any())
+    assert hits >= 2
+
+
+# ---------------------------------------------------------------------------------- simulator
+
+
+def test_reset_is_seeded_and_collision_free():
+    w = World("world_warehouse", size=24)
+    f1, p1 = w.reset(seed=5)
+    f2, p2 = w.reset(seed=5)
+    _, p3 = w.reset(seed=6)
+    assert np.array_equal(p1, p2) and np.array_equal(f1, f2) and not np.array_equal(p1, p3)
+    assert w.is_free(p1)
+    with pytest.raises(ValueError, match="wall"):
+        w.reset(start_pose=[0.5, 0.5, 0.0])  # inside the border wall
+
+
+def test_step_equals_render_of_integrated_pose():
+    w = World("world_office", size=24)
+    _, pose = w.reset(seed=0)
+    w.reset(start_pose=pose)
+    frame, new, collided = w.step([0.4, 0.1, 0.05])  # spacing units, radians; short: no wall
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    d = np.array([0.4, 0.1]) * w.spacing
+    expect = np.array([pose[0] + c * d[0] - s * d[1], pose[1] + s * d[0] + c * d[1], wrap(pose[2] + 0.05)])
+    assert not collided
+    np.testing.assert_allclose(new, expect, atol=1e-12)
+    assert np.array_equal(frame, w.render(expect))
+
+
+def test_driving_into_a_wall_stops_at_the_margin_and_reports():
+    w = World("world_office", size=24)
+    lay = w.layout
+    # Start in the free cell next to a wall on its east side, facing east.
+    iy, ix = next((y, x) for y, x in np.argwhere(lay.grid == 0) if lay.grid[y, x + 1] > 0 and
+                  w.is_free([x + 0.5, y + 0.5, 0]))
+    w.reset(start_pose=[ix + 0.5, iy + 0.5, 0.0])
+    collided_any = False
+    for _ in range(6):
+        _, pose, collided = w.step([2.0, 0.0, 0.0])  # 2 spacings per step: reaches the wall
+        collided_any |= collided
+    assert collided_any and collided  # keeps reporting while pushing into the wall
+    assert abs(lay.clearance(pose[None, :2])[0] - w.radius) < 2e-3  # stopped at the margin
+    assert abs(pose[0] - (ix + 1 - w.radius)) < 2e-3 and abs(pose[1] - (iy + 0.5)) < 1e-9
+    _, back, collided = w.step([0.0, 0.0, np.pi])  # turning in place is always allowed
+    assert not collided and abs(wrap(back[2] - np.pi)) < 1e-9
+
+
+def test_normalized_step_actions_replay_a_driven_trajectory():
+    # Actions from the data layer's step_actions (normalised, the model's convention) replayed
+    # in the simulator reproduce the poses and the frames.
+    w = World("world_garden", size=24, seed=3)
+    poses = w.episode(30, seed=1)
+    actions = step_actions(poses[:, :2], poses[:, 2], w.spec)
+    w.reset(start_pose=poses[0])
+    for k, a in enumerate(actions, start=1):
+        frame, pose, collided = w.step(a, normalized=True)
+        assert not collided
+        np.testing.assert_allclose(pose[:2], poses[k, :2], atol=1e-9)
+        assert abs(wrap(pose[2] - poses[k, 2])) < 1e-9
+    assert np.array_equal(frame, w.render(poses[-1]))
+    np.testing.assert_allclose(w.relative_action(poses[3], poses[4], normalized=True), actions[3], atol=1e-12)
+
+
+def test_goal_reached_tolerances():
+    g = [1.0, 2.0, 3.1]
+    assert goal_reached([1.3, 2.0, -3.1], g, pos_tol=0.5, yaw_tol=0.2)  # yaw wraps across pi
+    assert not goal_reached([1.6, 2.0, 3.1], g, pos_tol=0.5, yaw_tol=0.2)
+    assert not goal_reached([1.0, 2.0, 2.5], g, pos_tol=0.5, yaw_tol=0.2)
+
+
+def test_environment_roles():
+    assert len(TRAIN_ENVS) >= 3 and HELDOUT_ENVS == ("world_heldout",)
+    tex = {get_env(n).texture_set for n in TRAIN_ENVS}
+    assert get_env("world_heldout").texture_set not in tex  # an unseen look
+    assert len({get_env(n).spacing for n in ENVIRONMENTS}) == len(ENVIRONMENTS)
