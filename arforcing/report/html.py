@@ -1,0 +1,322 @@
+"""The evaluation report: one self-contained HTML page for one or several runs.
+
+Everything is inlined (CSS in a <style> element, plots as PNG and videos as GIF data URIs); the
+page loads nothing from the network and runs no script. Sections, in order: runs, visual results
+per dataset and mode (plots with CIs, tables with the paper's numbers and the baselines, paired
+comparisons, drift and training-length split, side-by-side videos), planning results when a run
+has planning JSON, and the commands and configs that produced every number.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from arforcing.evaluation.visual_results import compare_models
+from arforcing.metrics import DEFAULT_METRICS, METRICS
+from arforcing.report import paper
+from arforcing.report.plots import Series, metric_plot
+from arforcing.report.video import side_by_side_gif
+
+CSS = """
+body{font-family:system-ui,sans-serif;margin:1.5em auto;max-width:1200px;color:#222;padding:0 1em}
+h1{font-size:1.6em}h2{border-bottom:2px solid #ccc;padding-bottom:.2em;margin-top:2em}h3{margin-top:1.4em}
+table{border-collapse:collapse;margin:.6em 0;font-size:.85em}
+th,td{border:1px solid #ccc;padding:.25em .5em;text-align:right}th{background:#f2f2f2}
+td.label,th.label{text-align:left}tr.baseline td{color:#555;background:#fafafa}
+tr.paper td{color:#7a4b00;background:#fff8e8}td.absent,p.absent{color:#b00}
+.better{color:#060;font-weight:600}.worse{color:#b00;font-weight:600}
+.plots{display:flex;flex-wrap:wrap;gap:1em}.plots figure{margin:0}
+figcaption{font-size:.8em;color:#555}pre{background:#f6f6f6;padding:.6em;overflow-x:auto;font-size:.8em}
+.note{color:#555;font-size:.85em}
+"""
+
+
+@dataclass
+class RunData:
+    label: str
+    path: Path
+    visual: dict[str, dict] = field(default_factory=dict)  # "<dataset>/<mode_name>" -> eval JSON
+    planning: list[dict] = field(default_factory=list)  # other evaluation JSON (plan, closed loop)
+
+    def root(self) -> Path:
+        return self.path if self.path.is_dir() else self.path.parent
+
+
+def load_run(path: str | Path, label: str | None = None) -> RunData:
+    """A run: an `eval` output directory (visual_*.json, plan*.json, closed_loop*.json) or one JSON file."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: run directory or JSON file does not exist")
+    files = [path] if path.is_file() else sorted(p for p in path.glob("*.json") if ".partial" not in p.name)
+    run = RunData(label or (path.name if path.is_dir() else path.stem), path)
+    for f in files:
+        try:
+            data = json.loads(f.read_text())
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{f}: not valid JSON ({err})") from err
+        if not isinstance(data, dict):
+            continue
+        if str(data.get("schema", "")).startswith("arforcing.eval.visual/"):
+            run.visual[f"{data['dataset']}/{data['mode_name']}"] = data
+        elif f.name.startswith(("plan", "closed_loop")):
+            data.setdefault("_file", f.name)
+            run.planning.append(data)
+    if not run.visual and not run.planning:
+        raise ValueError(f"{path}: no evaluation JSON found (expected visual_*.json or plan*/closed_loop*.json)")
+    return run
+
+
+def esc(x) -> str:
+    return html.escape(str(x), quote=True)
+
+
+def data_uri(data: bytes, mime: str) -> str:
+    return f"data:{mime};base64,{base64.b64encode(data).decode('ascii')}"
+
+
+def fmt(v, digits: int = 3) -> str:
+    if v is None:
+        return "–"
+    return f"{v:.{digits}g}" if abs(v) >= 1000 or (v != 0 and abs(v) < 1e-3) else f"{v:.{digits}f}"
+
+
+def _interval_cell(entry: dict | None, digits: int = 3) -> str:
+    if not entry or entry.get("mean") is None:
+        note = (entry or {}).get("note", "absent")
+        return f'<td class="absent">{esc(note)}</td>'
+    ci = ""
+    if entry.get("ci_low") is not None:
+        ci = f' <span class="note">[{fmt(entry["ci_low"], digits)}, {fmt(entry["ci_high"], digits)}]</span>'
+    return f"<td>{fmt(entry['mean'], digits)}{ci}</td>"
+
+
+# --------------------------------------------------------------------------- visual sections
+def _streams(runs: Sequence[tuple[RunData, dict]]) -> list[tuple[str, str | None, dict, str]]:
+    """(label, baseline key or None, stream dict, run label) for the section's rows.
+
+    Every run's model is a row; baselines come from the first run and from any run evaluated on
+    other samples (their baseline numbers differ then).
+    """
+    rows, seen_samples = [], []
+    for run, data in runs:
+        rows.append((run.label if len(runs) > 1 else "model", None, data["models"]["model"], run.label))
+    for run, data in runs:
+        uids = tuple(data.get("per_sample", {}).get("uids", ()))
+        if uids in seen_samples:
+            continue
+        seen_samples.append(uids)
+        suffix = f" ({run.label})" if len(runs) > 1 and len(seen_samples) > 1 else ""
+        for key, entry in data["models"].items():
+            if entry.get("kind") == "baseline":
+                rows.append((f"{key}{suffix}", key, entry, run.label))
+    return rows
+
+
+def _metric_block(key: str, metric: str, runs: Sequence[tuple[RunData, dict]]) -> str:
+    first = runs[0][1]
+    horizons = first["horizons_s"]
+    info = METRICS[metric]
+    parts = [f'<h3 id="{esc(key)}-{metric}">{esc(info.label)}</h3>']
+    for run, data in runs:
+        skipped = data.get("skipped_metrics", {}).get(metric)
+        if skipped:
+            parts.append(f'<p class="absent" data-metric="{metric}">{esc(info.label)} absent in run '
+                         f'{esc(run.label)}: {esc(skipped)}</p>')
+    rows = [(label, base, entry["results"][metric]) for label, base, entry, _ in _streams(runs)
+            if metric in entry.get("results", {})]
+    if not rows:
+        return "".join(parts)
+    series = [Series(label, [r["horizon_s"] for r in res["per_horizon"]], [r["mean"] for r in res["per_horizon"]],
+                     [r["ci_low"] for r in res["per_horizon"]], [r["ci_high"] for r in res["per_horizon"]], base)
+              for label, base, res in rows]
+    paper_rows = paper.long_horizon_rows(first["dataset"], metric, horizons)
+    for label, values in paper_rows:
+        series.append(Series(label, horizons, values, baseline="paper"))
+    inside = first.get("inside_training_length")
+    limit = max([h for h, ok in zip(horizons, inside) if ok], default=None) if inside else None
+    png = metric_plot(series, info.label, f"{first['dataset']} {first['mode_name']}: {info.label}",
+                      higher_is_better=info.higher_is_better, inside_limit_s=limit)
+    parts.append(f'<figure><img class="metric-plot" data-metric="{metric}" alt="{esc(info.label)} vs horizon" '
+                 f'src="{data_uri(png, "image/png")}"><figcaption>mean and bootstrap 95% CI per horizon'
+                 f'{"; FID is a set statistic (no CI)" if not info.per_sample else ""}</figcaption></figure>')
+    head = "".join(f"<th>{h:g} s</th>" for h in horizons)
+    body = []
+    for label, base, res in rows:
+        cells = "".join(_interval_cell(r) for r in res["per_horizon"])
+        n = res["per_horizon"][0].get("n", "")
+        body.append(f'<tr class="{"baseline" if base else "model"}"><td class="label">{esc(label)}</td>{cells}<td>{n}</td></tr>')
+    for run, data in runs:
+        if data.get("skipped_metrics", {}).get(metric):
+            label = run.label if len(runs) > 1 else "model"
+            body.append(f'<tr class="model"><td class="label">{esc(label)}</td>'
+                        f'<td class="absent" colspan="{len(horizons) + 1}">absent (metric skipped, see above)</td></tr>')
+    for label, values in paper_rows:
+        cells = "".join(f"<td>{fmt(v)}</td>" for v in values)
+        body.append(f'<tr class="paper"><td class="label">{esc(label)}</td>{cells}<td>–</td></tr>')
+    parts.append(f'<table class="results" data-metric="{metric}"><tr><th class="label">model</th>{head}<th>n</th></tr>'
+                 f'{"".join(body)}</table>')
+    if paper_rows:
+        parts.append(f'<p class="note">paper rows: {esc(paper.PAPER_SOURCE)}.</p>')
+    return "".join(parts)
+
+
+def _comparison_block(key: str, runs: Sequence[tuple[RunData, dict]]) -> str:
+    """Model minus each baseline (from the eval JSON) and run A minus run B (paired, here)."""
+    horizons = runs[0][1]["horizons_s"]
+    head = "".join(f"<th>{h:g} s</th>" for h in horizons)
+    rows = []
+    for run, data in runs:
+        for name, per_metric in data.get("comparisons", {}).items():
+            for metric, entries in per_metric.items():
+                rows.append((f"{run.label}: {name}", metric, entries))
+    for i in range(len(runs)):
+        for j in range(i + 1, len(runs)):
+            for metric, entries in compare_models(runs[i][1], runs[j][1]).items():
+                rows.append((f"{runs[i][0].label} − {runs[j][0].label}", metric, entries))
+    if not rows:
+        return ""
+    body = []
+    for label, metric, entries in rows:
+        cells = []
+        for e in entries:
+            cls = "better" if e["verdict"] == "A better" else ("worse" if e["verdict"] == "A worse" else "")
+            cells.append(f'<td class="{cls}" title="{esc(e["verdict"])}">{fmt(e["mean"])} '
+                         f'<span class="note">[{fmt(e["ci_low"])}, {fmt(e["ci_high"])}]</span></td>')
+        body.append(f'<tr><td class="label">{esc(label)}</td><td class="label">{esc(metric)}</td>{"".join(cells)}</tr>')
+    return (f'<h3 id="{esc(key)}-paired">Paired differences (A − B, same samples and seeds)</h3>'
+            f'<p class="note">bootstrap 95% CI over observations; green: A significantly better, red: worse.</p>'
+            f'<table class="comparisons"><tr><th class="label">A − B</th><th class="label">metric</th>{head}</tr>'
+            f'{"".join(body)}</table>')
+
+
+def _drift_block(key: str, runs: Sequence[tuple[RunData, dict]]) -> str:
+    rows = []
+    for label, _, entry, _ in _streams(runs):
+        for metric, res in entry.get("results", {}).items():
+            d, split = res.get("drift_per_doubling"), res.get("training_length_split") or {}
+            if d is None:
+                continue
+            rows.append(f'<tr><td class="label">{esc(label)}</td><td class="label">{esc(metric)}</td>{_interval_cell(d)}'
+                        f'{_interval_cell(split.get("inside"))}{_interval_cell(split.get("beyond"))}'
+                        f'{_interval_cell(split.get("beyond_minus_inside"))}</tr>')
+    if not rows:
+        return ""
+    ltp = runs[0][1].get("len_traj_pred")
+    return (f'<h3 id="{esc(key)}-drift">Drift and training length</h3>'
+            f'<p class="note">drift: least-squares slope of the metric against log2(horizon), i.e. change per doubling '
+            f'of the horizon. Inside/beyond: mean over horizons reachable within the training rollout length '
+            f'(len_traj_pred = {esc(ltp)} frames) and beyond it; "absent" where a group is empty.</p>'
+            f'<table class="drift"><tr><th class="label">model</th><th class="label">metric</th><th>drift / doubling</th>'
+            f'<th>inside</th><th>beyond</th><th>beyond − inside</th></tr>{"".join(rows)}</table>')
+
+
+def _video_block(key: str, runs: Sequence[tuple[RunData, dict]], max_videos: int) -> str:
+    """GT | model per run, for the example observations the first run kept."""
+    first_run, first = runs[0]
+    figures = []
+    for rel in first.get("examples", [])[:max_videos]:
+        columns, context, labels = [], None, None
+        for run, data in runs:
+            path = run.root() / rel
+            if rel not in data.get("examples", []) or not path.is_file():
+                continue
+            with np.load(path, allow_pickle=False) as z:
+                if not columns:
+                    columns.append(("ground truth", z["gt"]))
+                    context, labels = z["context"], [str(s) for s in z["labels"]]
+                    uid = str(z["uid"])
+                if len(z["model"]) == len(columns[0][1]):
+                    columns.append((run.label if len(runs) > 1 else "model", z["model"]))
+        if len(columns) < 2:
+            continue
+        gif = side_by_side_gif(columns, context=context, step_labels=labels)
+        figures.append(f'<figure><img class="rollout-video" alt="prediction video {esc(uid)}" '
+                       f'src="{data_uri(gif, "image/gif")}"><figcaption>{esc(uid)}: context, then '
+                       f'{" | ".join(esc(c[0]) for c in columns)}</figcaption></figure>')
+    if not figures:
+        return ""
+    return f'<h3 id="{esc(key)}-videos">Predictions side by side</h3><div class="plots">{"".join(figures)}</div>'
+
+
+def visual_section(key: str, runs: Sequence[tuple[RunData, dict]], max_videos: int = 4) -> str:
+    first = runs[0][1]
+    metrics = [m for m in DEFAULT_METRICS if any(m in d.get("metrics", {}) for _, d in runs)]
+    idx = first.get("index", {})
+    intro = (f'<p class="note">split {esc(first["split"])}, {first["n_observations"]} observations '
+             f'({esc(idx.get("source", ""))}), {first["goals_per_obs"]} generation(s) per observation, horizons '
+             f'{", ".join(f"{h:g}" for h in first["horizons_s"])} s = frames {first["horizon_frames"]} at '
+             f'{first["dataset_fps"]} fps, model steps {first["horizon_steps"]}.</p>')
+    body = "".join(_metric_block(key, m, runs) for m in metrics)
+    return (f'<section class="visual" id="{esc(key)}"><h2>{esc(first["dataset"])} — {esc(first["mode_name"])}</h2>'
+            f'{intro}{body}{_comparison_block(key, runs)}{_drift_block(key, runs)}{_video_block(key, runs, max_videos)}'
+            f'</section>')
+
+
+def _commands_section(runs: Sequence[RunData]) -> str:
+    items = []
+    for run in runs:
+        for key, data in sorted(run.visual.items()):
+            items.append((run.label, key, data.get("command"), data.get("config"), data.get("models", {}).get("model")))
+        for data in run.planning:
+            items.append((run.label, data.get("_file", "planning"), data.get("command"), data.get("config"), None))
+    parts = []
+    for label, key, command, config, model in items:
+        ident = ""
+        if model:
+            ident = f'<p class="note">checkpoint {esc(model.get("checkpoint"))}, sha256 {esc(model.get("checkpoint_sha256"))}</p>'
+        parts.append(f'<h3>{esc(label)}: {esc(key)}</h3>{ident}<pre class="command">{esc(command or "(not recorded)")}</pre>'
+                     f'<details><summary>config</summary><pre>{esc(json.dumps(config, indent=1, default=str))}</pre></details>')
+    return f'<section id="commands"><h2>Commands and configs</h2>{"".join(parts)}</section>'
+
+
+def build_report(runs: Sequence[RunData], *, title: str = "arforcing evaluation report", max_videos: int = 4) -> str:
+    """The whole page as a string."""
+    from arforcing.report.planning import planning_section
+
+    if not runs:
+        raise ValueError("a report needs at least one run")
+    keys = sorted({k for r in runs for k in r.visual})
+    sections = []
+    for key in keys:
+        group = [(r, r.visual[key]) for r in runs if key in r.visual]
+        sections.append(visual_section(key, group, max_videos))
+    plan = planning_section(runs)
+    run_rows = "".join(
+        f'<tr><td class="label">{esc(r.label)}</td><td class="label">{esc(r.path)}</td>'
+        f'<td class="label">{esc(", ".join(sorted(r.visual)) or "–")}</td><td>{len(r.planning)}</td></tr>' for r in runs)
+    toc = "".join(f'<li><a href="#{esc(k)}">{esc(k)}</a></li>' for k in keys)
+    if plan:
+        toc += '<li><a href="#planning">planning</a></li>'
+    return (
+        f'<!DOCTYPE html><html lang="en"><head><meta charset="utf-8"><title>{esc(title)}</title>'
+        f'<meta name="viewport" content="width=device-width, initial-scale=1"><style>{CSS}</style></head><body>'
+        f'<h1>{esc(title)}</h1><p class="note">generated {esc(time.strftime("%Y-%m-%d %H:%M"))}; every number below '
+        f'comes from the JSON files listed, produced by the commands at the end.</p>'
+        f'<table class="runs"><tr><th class="label">run</th><th class="label">path</th><th class="label">visual</th>'
+        f'<th>planning files</th></tr>{run_rows}</table><ul class="toc">{toc}<li><a href="#commands">commands</a></li></ul>'
+        f'{"".join(sections)}{plan}{_commands_section(runs)}</body></html>'
+    )
+
+
+def write_report(run_paths: Sequence[str | Path], out: str | Path, *, labels: Sequence[str] | None = None,
+                 title: str | None = None, max_videos: int = 4) -> Path:
+    """Load the runs, render, write `out` atomically; returns its path."""
+    from arforcing.utils.io import atomic_write_text
+
+    if labels is not None and len(labels) != len(run_paths):
+        raise ValueError(f"{len(labels)} labels for {len(run_paths)} runs")
+    runs = [load_run(p, labels[i] if labels else None) for i, p in enumerate(run_paths)]
+    names = [r.label for r in runs]
+    if len(set(names)) != len(names):
+        raise ValueError(f"run labels must be unique, got {names}; pass --labels")
+    page = build_report(runs, title=title or "arforcing evaluation report", max_videos=max_videos)
+    atomic_write_text(out, page)
+    return Path(out)
