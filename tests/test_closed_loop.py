@@ -103,3 +103,19 @@ def test_closed_loop_bad_input(world_root, tmp_path):
     with pytest.raises(ValueError, match="smaller than the checkpoint's 64x64"):
         cl.evaluate_closed_loop(tiny_planning_model(image_size=64), world_root, DATASET, tmp_path / "o", CFG,
                                 progress=False)
+
+
+def test_cli_eval_closed_loop(world_root, tmp_path, capsys):
+    from arforcing.cli import main
+    from test_planning import save_tiny_checkpoint
+
+    ckpt = save_tiny_checkpoint(tmp_path / "ckpt")
+    args = ["eval", "closed-loop", "--checkpoint", str(ckpt), "--data", str(world_root), "--dataset", DATASET,
+            "--out", str(tmp_path / "out"), "--cost", "latent", "--candidates", "4", "--elites", "2",
+            "--repeats", "1", "--goals", "2", "--episodes", "1", "--steps", "2", "--no-progress"]
+    assert main(args) == 0
+    doc = json.loads((tmp_path / "out" / f"closed_loop_{DATASET}.json").read_text())
+    assert doc["goals"]["2"]["n"] == 1 and doc["config"]["execute"] == 8
+    assert "closed-loop 2s (1 episodes)" in capsys.readouterr().out
+    assert main(args[:-1] + ["--execute", "0", "--no-progress"]) == 2
+    assert "execute must be in 1..8" in capsys.readouterr().err

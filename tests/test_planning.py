@@ -389,3 +389,40 @@ def test_proposal_actions_round_trip_with_per_step_poses():
     pos, yaw = p.poses(z)
     actions = proposal_actions(pos.double().numpy(), yaw.double().numpy(), DatasetSpec("x", 1.0))
     np.testing.assert_allclose(actions[0], p.actions(z)[0].numpy(), atol=1e-5)
+
+
+# ----------------------------------------------------------------------------- CLI
+def save_tiny_checkpoint(path, context_size=4, latent=8):
+    """A model dir (save_model) with a pixel-latent CDiT: load_world_model infers pixel latents at
+    image size = input size."""
+    from arforcing.models.cdit import CDiT
+    from arforcing.models.checkpoint import save_model
+
+    torch.manual_seed(0)
+    model = CDiT(input_size=latent, context_size=context_size, patch_size=2, in_channels=3, hidden_size=32,
+                 depth=1, num_heads=2)
+    for p_ in model.parameters():
+        torch.nn.init.normal_(p_, std=0.05)
+    save_model(path, model, ema_is_model=True)
+    return path
+
+
+def test_cli_eval_plan(tmp_path, capsys):
+    from arforcing.cli import main
+
+    make_toy_dataset(tmp_path)
+    ckpt = save_tiny_checkpoint(tmp_path / "ckpt")
+    args = ["eval", "plan", "--checkpoint", str(ckpt), "--data", str(tmp_path), "--dataset", "toy",
+            "--out", str(tmp_path / "out"), "--cost", "latent", "--candidates", "4", "--elites", "2",
+            "--repeats", "1", "--horizons", "2,4", "--limit", "2", "--steps", "2", "--no-progress"]
+    assert main(args) == 0
+    doc = json.loads((tmp_path / "out" / "plan_toy.json").read_text())
+    assert doc["model"]["checkpoint_sha256"] and doc["model"]["steps"] == 2
+    assert doc["config"]["cem"] == {"candidates": 4, "elites": 2, "repeats": 1, "iters": 1, "max_batch": None}
+    assert "--candidates 4" in doc["command"] and "plan 2s (2 samples)" in capsys.readouterr().out
+    assert main(args[:-3] + ["--horizons", "3", "--no-progress"]) == 2
+    assert "multiple of the 8-frame decision stride" in capsys.readouterr().err
+    ctx8 = save_tiny_checkpoint(tmp_path / "ctx8", context_size=8)
+    write_eval_index(tmp_path / "data_splits" / "toy" / "test" / "navigation_eval.pkl", [("traj_0", 3, 8, 8)])
+    assert main(args[:2] + ["--checkpoint", str(ctx8)] + args[4:]) == 2
+    assert "context 8" in capsys.readouterr().err

@@ -22,9 +22,11 @@ the final distance to the goal and collisions, each with a bootstrap 95% CI.
 
 from __future__ import annotations
 
+import argparse
 import math
 import time
 from dataclasses import asdict, dataclass, replace
+from functools import partial
 from pathlib import Path
 from typing import Callable
 
@@ -38,11 +40,15 @@ from arforcing.data.registry import get_dataset
 from arforcing.evaluation.planning import (
     PlanningModel,
     ResumeStore,
-    _summary,
-    _versions,
+    add_common_args,
+    command_line,
     horizon_frames,
+    parse_floats,
     seed_for,
+    setup_from_args,
     split_trajectories,
+    summarize,
+    versions,
 )
 from arforcing.metrics.trajectory import wrap_angle
 from arforcing.planning.cem import CEMConfig, cem_plan
@@ -238,7 +244,7 @@ def evaluate_closed_loop(
     if width < model.image_size and height < model.image_size:
         raise ValueError(f"the world renders {width}x{height} frames, smaller than the checkpoint's "
                          f"{model.image_size}x{model.image_size} input: planning would upsample every frame")
-    cost = build_cost(cfg.cost, decode=model.tokenizer.decode, alexnet_weights=alexnet_weights,
+    cost = build_cost(cfg.cost, decode=partial(model.tokenizer.decode, size=model.image_size), alexnet_weights=alexnet_weights,
                       device=model.device, lpips_module=lpips_module)
     episodes = {k: select_episodes(trajs, k, cfg.episodes, model.context_size, cfg.seed) for k in frames.values()}
     fingerprint = {"schema": SCHEMA, "model": model.identity, "config": cfg.to_dict(), "dataset": dataset,
@@ -264,14 +270,45 @@ def evaluate_closed_loop(
         names = recs[0]["metrics"].keys() if recs else ()
         summary[f"{s:g}"] = {"goal_frames": k, "n": len(recs),
                              "mean_steps": float(np.mean([r["steps"] for r in recs])) if recs else None,
-                             "metrics": _summary({n: [r["metrics"][n] for r in recs] for n in names}, cfg.seed)}
+                             "metrics": summarize({n: [r["metrics"][n] for r in recs] for n in names}, cfg.seed)}
     out = {
         "schema": SCHEMA, "dataset": {"name": dataset, **spec.to_dict()}, "split": split, "model": model.identity,
         "config": cfg.to_dict(), "cost": {"name": cost.name, "source": cost.source}, "goals": summary,
         "seeds": {"seed": cfg.seed, "episodes": "numpy default_rng([seed, goal_frames]) choice",
                   "per_episode_generator": "sha256(seed:closed_loop:goal_frames:index) -> torch.Generator"},
-        "command": command, "versions": _versions(), "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "command": command, "versions": versions(), "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "episodes": [store.records[f"k{k}/{e.index}"] for k, es in episodes.items() for e in es],
     }
     atomic_write_json(Path(out_dir) / f"closed_loop_{dataset}.json", out)
     return out
+
+
+# ============================================================================ CLI
+def add_closed_loop_parser(eval_subparsers) -> None:
+    """`eval closed-loop` (added by `arforcing.evaluation.planning.register_plan`)."""
+    c = eval_subparsers.add_parser(
+        "closed-loop", help="closed-loop planning in the embedded world: success rate, SPL, final distance",
+        description="Plan, execute in the world simulator, observe, re-plan until the goal pose (from a held-out "
+                    "trajectory, k frames after the start) is reached or the step budget runs out.")
+    add_common_args(c)
+    c.add_argument("--goals", type=parse_floats, default=(2, 4, 8, 16), help="goal distances in seconds")
+    c.add_argument("--episodes", type=int, default=8, help="episodes per goal distance")
+    c.add_argument("--execute", type=int, default=8, help="planned steps executed before re-planning (1-8)")
+    c.add_argument("--budget-factor", type=float, default=2.0, help="step budget = factor x goal frames")
+    c.add_argument("--pos-tol", type=float, default=2.0, help="goal position tolerance (spacing units)")
+    c.add_argument("--yaw-tol", type=float, default=math.pi / 6, help="goal yaw tolerance (radians)")
+    c.set_defaults(func=run_closed_loop_command)
+
+
+def run_closed_loop_command(args: argparse.Namespace) -> int:
+    cfg = ClosedLoopConfig(args.goals, args.episodes, args.execute, args.budget_factor, args.pos_tol, args.yaw_tol,
+                           args.param, args.cost, seed=args.seed)
+    cem, prior, model = setup_from_args(args)
+    result = evaluate_closed_loop(model, args.data, args.dataset, args.out, replace(cfg, cem=cem, prior=prior),
+                                  splits=args.splits, split=args.split, alexnet_weights=args.alexnet_weights,
+                                  command=command_line(args, "closed-loop"), progress=not args.no_progress)
+    for g, entry in result["goals"].items():
+        cells = " ".join(f"{k}={v['mean']:.3g}" for k, v in entry["metrics"].items() if v)
+        print(f"{args.dataset} closed-loop {g}s ({entry['n']} episodes): {cells}")
+    print(f"wrote {Path(args.out) / f'closed_loop_{args.dataset}.json'}")
+    return 0

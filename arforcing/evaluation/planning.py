@@ -23,10 +23,14 @@ with the same configuration skips what is there, a different configuration is re
 
 from __future__ import annotations
 
+import argparse
 import hashlib
 import json
+import math
+import shlex
 import time
 from dataclasses import asdict, dataclass, replace
+from functools import partial
 from pathlib import Path
 from typing import Callable, Protocol
 
@@ -150,7 +154,7 @@ class ResumeStore:
         atomic_write_json(self.path, {"fingerprint": self.fingerprint, "records": self.records}, indent=None)
 
 
-def _summary(values: dict[str, list[float]], seed: int) -> dict:
+def summarize(values: dict[str, list[float]], seed: int) -> dict:
     out = {}
     for name, vals in values.items():
         finite = [v for v in vals if v is not None and np.isfinite(v)]
@@ -206,7 +210,7 @@ def run_planning_eval(
         entry: dict = {"frames": h, "decisions": h // DECISION_STRIDE, "n": len(recs)}
         for group in metric_groups:
             names = recs[0][group].keys() if recs else ()
-            entry[group] = _summary({n: [r[group][n] for r in recs] for n in names}, config.seed)
+            entry[group] = summarize({n: [r[group][n] for r in recs] for n in names}, config.seed)
         summary[f"{h / config.fps:g}"] = entry
     return summary
 
@@ -380,7 +384,7 @@ def check_compatible(model: PlanningModel, trajs: dict[str, Trajectory], dataset
 SCHEMA = "arforcing.eval.plan/1"
 
 
-def _versions() -> dict:
+def versions() -> dict:
     import platform
 
     import arforcing
@@ -419,7 +423,7 @@ def evaluate_plan(
         frames = [horizon_frames(s, spec.fps) for s in config.horizons_s]
         tasks_by_h = {h: [t for t in tasks if t.curr + h < trajs[t.traj].n_frames] for h in frames}
     check_compatible(model, trajs, dataset)
-    cost = build_cost(config.cost, decode=model.tokenizer.decode, alexnet_weights=alexnet_weights,
+    cost = build_cost(config.cost, decode=partial(model.tokenizer.decode, size=model.image_size), alexnet_weights=alexnet_weights,
                       device=model.device, lpips_module=lpips_module)
     data = FramePlanningData(trajs, spec, model, config.seed)
     out_dir = Path(out_dir)
@@ -443,8 +447,129 @@ def evaluate_plan(
         "index": info, "horizons": summary,
         "seeds": {"seed": config.seed, "per_batch_generator": "sha256(seed:frames:first_index) -> torch.Generator",
                   "encode": "sha256(seed:encode:traj:frames)", "bootstrap_seed": config.seed},
-        "command": command, "versions": _versions(), "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "command": command, "versions": versions(), "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "samples": [store.records[f"h{h}/{t.index}"] for h, ts in tasks_by_h.items() for t in ts],
     }
     atomic_write_json(out_dir / f"plan_{dataset}.json", out)
     return out
+
+
+# ============================================================================ CLI
+def planning_model(checkpoint: str, *, which: str = "ema", device: str = "cpu", sampler: str = "ddim",
+                   steps: int | str = 10, context_update: str = "latent", tokenizer: str | None = None,
+                   tokenizer_path: str | None = None, image_size: int | None = None) -> PlanningModel:
+    """Load a checkpoint (`evaluation.world_model.load_world_model`) as a `PlanningModel`."""
+    from arforcing.evaluation.world_model import CheckpointPredictor, load_world_model
+    from arforcing.planning.cem import rollout_predictor
+
+    wm = load_world_model(checkpoint, which=which, device=device, tokenizer=tokenizer,
+                          tokenizer_path=tokenizer_path, image_size=image_size)
+    m = wm.config.model
+    identity = CheckpointPredictor(wm, sampler=sampler, steps=steps, context_update=context_update,
+                                   checkpoint=checkpoint, device=device).identity()
+    predict = rollout_predictor(wm.model, wm.diffusion, sampler=sampler, steps=steps,
+                                context_update=context_update, tokenizer=wm.tokenizer)
+    return PlanningModel(predict, wm.tokenizer, wm.image_size, wm.context_size, (m.in_channels, m.input_size, m.input_size),
+                         torch.device(device), identity)
+
+
+def parse_floats(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        values = ()
+    if not values:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}")
+    return values
+
+
+def add_common_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--checkpoint", required=True, help="training run / checkpoint dir or a model dir (config.json)")
+    p.add_argument("--data", required=True, help="dataset root (GNM/NWM format)")
+    p.add_argument("--dataset", required=True, help="dataset name under ROOT")
+    p.add_argument("--out", required=True, help="output directory (JSON; partial results for resuming)")
+    p.add_argument("--cost", choices=("lpips", "latent"), default="lpips",
+                   help="terminal cost: LPIPS to the goal image (paper; needs AlexNet weights) or latent MSE")
+    p.add_argument("--alexnet-weights", default=None, help="torchvision alexnet-owt-7be5be79.pth for LPIPS")
+    p.add_argument("--param", choices=("nwm", "per_step"), default="nwm", help="action parameterisation searched")
+    p.add_argument("--candidates", type=int, default=120)
+    p.add_argument("--elites", type=int, default=5)
+    p.add_argument("--repeats", type=int, default=3, help="rollouts per candidate, costs averaged")
+    p.add_argument("--iters", type=int, default=1, help="CEM iterations (NWM's planning command: 1)")
+    p.add_argument("--max-batch", type=int, default=None, help="split the candidate batch into chunks of N rows")
+    p.add_argument("--prior-mean", type=parse_floats, default=None, help="x,y,yaw initial mean (NWM sample space)")
+    p.add_argument("--prior-std", type=parse_floats, default=None, help="x,y,yaw initial std")
+    p.add_argument("--sampler", choices=("ddim", "ddpm"), default="ddim")
+    p.add_argument("--steps", default="10", help="denoising steps per frame (NWM: ddpm 250)")
+    p.add_argument("--context-update", choices=("latent", "pixel_roundtrip"), default="latent")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--split", default="test")
+    p.add_argument("--splits", default=None, help="splits folder (NWM checkout layout); default ROOT/data_splits")
+    p.add_argument("--which", choices=("ema", "model"), default="ema")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--tokenizer", default=None, help="model dirs without a training config only")
+    p.add_argument("--tokenizer-path", default=None, help="model dirs without a training config only")
+    p.add_argument("--image-size", type=int, default=None, help="model dirs without a training config only")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def register_plan(eval_subparsers) -> None:
+    """Add `eval plan` and `eval closed-loop` (called by arforcing.commands.eval)."""
+    p = eval_subparsers.add_parser(
+        "plan", help="open-loop planning: CEM with the world model, ATE/RPE/PosErr/YawErr per horizon",
+        description="Plan on the split's navigation_eval.pkl (or a generated index) for horizons of 2-16 s; "
+                    "longer horizons chain 8-frame decisions in imagination. Resumable: rerun to continue.")
+    add_common_args(p)
+    p.add_argument("--horizons", type=parse_floats, default=DEFAULT_HORIZONS_S, help="seconds, multiples of 2 (at 4 fps)")
+    p.add_argument("--index", default=None, help="planning index pickle or 'generate' (default: navigation_eval.pkl)")
+    p.add_argument("--limit", type=int, default=None, help="evenly spaced subset of N samples")
+    p.add_argument("--batch-size", type=int, default=1, help="samples planned together (paper: 1)")
+    p.add_argument("--proposals", default=None, help="score candidate trajectories from FILE (.json/.npz) instead of CEM")
+    p.set_defaults(func=run_plan_command)
+    from arforcing.evaluation.closed_loop import add_closed_loop_parser
+
+    add_closed_loop_parser(eval_subparsers)
+
+
+def setup_from_args(args: argparse.Namespace) -> tuple[CEMConfig, PlanPrior | None, PlanningModel]:
+    """Cheap checks first (nothing loaded yet), then the checkpoint."""
+    cem = CEMConfig(args.candidates, args.elites, args.repeats, args.iters, args.max_batch)
+    prior = None
+    if args.prior_mean is not None or args.prior_std is not None:
+        base = plan_prior(args.dataset)
+        prior = PlanPrior(tuple(args.prior_mean or base.mean), tuple(args.prior_std or base.std), source="command line")
+    steps = int(args.steps) if str(args.steps).isdigit() else args.steps
+    model = planning_model(args.checkpoint, which=args.which, device=args.device, sampler=args.sampler, steps=steps,
+                           context_update=args.context_update, tokenizer=args.tokenizer,
+                           tokenizer_path=args.tokenizer_path, image_size=args.image_size)
+    return cem, prior, model
+
+
+def command_line(args: argparse.Namespace, name: str) -> str:
+    """The full command with every option spelled out, to reproduce a run."""
+    parts = ["arforcing", "eval", name]
+    for key, value in vars(args).items():
+        if key in {"func", "command", "eval_command", "no_progress"} or value is None or value is False:
+            continue
+        parts.append("--" + key.replace("_", "-"))
+        if value is not True:
+            parts.append(",".join(f"{v:g}" for v in value) if isinstance(value, tuple) else str(value))
+    return " ".join(shlex.quote(p) for p in parts)
+
+
+def run_plan_command(args: argparse.Namespace) -> int:
+    cfg = PlanEvalConfig(args.horizons, args.param, args.cost, None, None, args.seed, args.batch_size)
+    if args.batch_size < 1:
+        raise ValueError(f"--batch-size must be >= 1, got {args.batch_size}")
+    for s in args.horizons:
+        horizon_frames(s, get_dataset(args.dataset, root=args.data).fps)
+    cem, prior, model = setup_from_args(args)
+    result = evaluate_plan(model, args.data, args.dataset, args.out, replace(cfg, cem=cem, prior=prior),
+                           splits=args.splits, split=args.split, index=args.index, limit=args.limit,
+                           proposals=args.proposals, alexnet_weights=args.alexnet_weights,
+                           command=command_line(args, "plan"), progress=not args.no_progress)
+    for h, entry in result["horizons"].items():
+        cells = " ".join(f"{k}={v['mean']:.4g}" for k, v in entry["metrics"].items() if v)
+        print(f"{args.dataset} plan {h}s ({entry['n']} samples): {cells}")
+    print(f"wrote {Path(args.out) / f'plan_{args.dataset}.json'}")
+    return 0
