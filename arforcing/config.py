@@ -48,12 +48,20 @@ class DataConfig:
     root: str = "data"  # dataset root in GNM/NWM format (one folder per dataset)
     datasets: list[str] = field(default_factory=lambda: ["recon"])
     split: str = "train"
+    # folder with <dataset>/<split>/traj_names.txt ("" = ROOT/data_splits); NWM's `data_splits` checkout works
+    splits: str = ""
     image_size: int = 224
-    tokenizer: str = "sd-vae"  # arforcing.tokenizers.get_tokenizer name
-    latent_cache: str = ""  # optional latent cache folder per dataset: ROOT/<dataset>/<latent_cache>
+    tokenizer: str = "sd-vae"  # arforcing.tokenizers.get_tokenizer name: sd-vae | pixel | learned-vae
+    tokenizer_path: str = ""  # sd-vae: local weights dir or Hub id ("" = default); learned-vae: its dir
+    pixel_resolution: int = 0  # pixel tokenizer: latent side (0 = the image size)
+    # folder with one latent cache per dataset (<latent_cache>/<dataset>); "" encodes JPEGs on the fly
+    latent_cache: str = ""
     goals_per_obs: int = 4  # parallel: targets per context
     min_goal: int = -64  # parallel: target offsets in [min_goal, max_goal]
     max_goal: int = 64
+    traj_stride: int = 1  # spacing of the context end times enumerated per trajectory
+    skip_short: bool = False  # leave out (and log) trajectories too short for any sample
+    cache_frames: int = 0  # decoded JPEG frames kept per process (on-the-fly encoding only)
     num_workers: int = 0
 
 

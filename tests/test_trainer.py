@@ -122,6 +122,12 @@ def test_training_writes_metrics_tb_checkpoints_and_loss_falls(tmp_path, objecti
     assert state["step"] == 40 and state["world_size"] == 1
     saved, live = load_file(str(latest / "model.safetensors")), weights(trainer.model)
     assert saved.keys() == live.keys() and all(torch.equal(saved[k], live[k]) for k in live)
+    # evaluation tools load the EMA weights straight from a checkpoint directory
+    from arforcing.models.checkpoint import load_model
+
+    ema_model, _ = load_model(latest, which="ema")
+    ema_live = weights(trainer.ema.module)
+    assert all(torch.equal(v, ema_live[k]) for k, v in ema_model.state_dict().items())
 
 
 def test_rerun_after_completion_is_a_no_op(tmp_path):
@@ -254,3 +260,72 @@ def test_checkpoint_pruning_keeps_multiples(tmp_path):
     make_toy_run(tmp_path, cfg).fit()
     names = sorted(p.name for p in Path(tmp_path, "checkpoints").iterdir())
     assert names == ["latest", "step_00000004", "step_00000006"]
+
+
+# ----------------------------------------------------------------------------- CLI, real data
+SMOKE = Path(__file__).resolve().parents[1] / "configs" / "smoke.yaml"
+
+
+def write_nwm_dataset(root: Path, n_traj=3, T=30):
+    """A tiny NWM-format `recon` dataset: a bright bar sliding across the image as the robot turns."""
+    import numpy as np
+
+    from arforcing.data.format import DatasetPaths, write_split, write_trajectory
+
+    paths = DatasetPaths(root, "recon")
+    names = []
+    for k in range(n_traj):
+        yaw = np.cumsum(np.full(T, 0.05 * (k + 1)))
+        position = np.cumsum(np.stack([0.25 * np.cos(yaw), 0.25 * np.sin(yaw)], 1), 0)
+        frames = np.zeros((T, 24, 32, 3), dtype=np.uint8)
+        for t in range(T):
+            col = int((4 * t + 7 * k) % 32)
+            frames[t, :, max(col - 3, 0):col + 3] = (200, 120 + 40 * k, 60)
+            frames[t, 16:] += np.uint8(40)
+        name = f"traj_{k}"
+        write_trajectory(paths.traj_dir(name), frames, position, yaw)
+        names.append(name)
+    write_split(paths.split_file("train"), names)
+    return root
+
+
+@pytest.mark.parametrize("objective", ["parallel", "ar_forcing"])
+def test_cli_trains_on_an_nwm_format_dataset_and_resumes_by_rerunning(tmp_path, objective):
+    from arforcing.cli import main
+
+    root = write_nwm_dataset(tmp_path / "data")
+    out = tmp_path / "run"
+    args = ["train", "--config", str(SMOKE), "--out", str(out), f"data.root={root}", "data.datasets=[recon]",
+            f"objective.name={objective}", "checkpoint.every=2", "log.progress=false", "train.batch_size=4"]
+    assert main(args + ["train.max_steps=4"]) == 0
+    assert [r["step"] for r in read_metrics(out / "metrics.jsonl")] == [1, 2, 3, 4]
+    assert main(args + ["train.max_steps=6"]) == 0  # same command, longer: continues from step 4
+    records = read_metrics(out / "metrics.jsonl")
+    assert [r["step"] for r in records] == list(range(1, 7))
+    assert resolve_checkpoint(out).name == "step_00000006"
+    assert list((out / "tb").glob("events.out.tfevents.*")) and (out / "config.yaml").is_file()
+    assert records[0]["frames"] == 4 * 4  # batch 4 x (G = 4 goals | L = 4 AR steps)
+
+
+def test_cli_reports_config_errors(tmp_path, capsys):
+    from arforcing.cli import main
+
+    assert main(["train", "--config", str(SMOKE), "--out", str(tmp_path), "train.seeed=1"]) == 2
+    assert "unknown field train.seeed" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("objective", ["parallel", "ar_forcing"])
+def test_smoke_config_learns_on_the_embedded_world(tmp_path_factory, objective):
+    from arforcing.cli import main
+    from arforcing.world.generate import GenerateConfig, generate
+
+    root = tmp_path_factory.getbasetemp() / "world_smoke"
+    if not (root / "datasets.yaml").is_file():
+        generate(GenerateConfig(out=root, preset="smoke", progress=False))
+    out = tmp_path_factory.mktemp(f"smoke_{objective}")
+    assert main(["train", "--config", str(SMOKE), "--out", str(out), f"data.root={root}",
+                 f"objective.name={objective}", "log.progress=false"]) == 0
+    losses = [r["loss"] for r in read_metrics(out / "metrics.jsonl")]
+    assert len(losses) == 40
+    assert sum(losses[-8:]) / 8 < 0.5 * sum(losses[:8]) / 8

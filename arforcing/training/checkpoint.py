@@ -5,6 +5,8 @@ Layout under `DIR/checkpoints/`:
     step_00001000/            one complete checkpoint (written as .tmp-step_00001000, then renamed)
         model.safetensors     full (unsharded) float32 state dict of the model
         ema.safetensors       the same for the EMA copy
+        config.json           CDiT architecture (arforcing.models.checkpoint format), so
+                              `load_model(step_dir)` loads the EMA weights for evaluation
         optimizer.safetensors optimizer tensors, keys "state/<param fqn>/<name>"
         optimizer.json        optimizer param_groups and non-tensor state
         objective.safetensors objective-owned tensors (only when the objective has state)
@@ -132,8 +134,15 @@ def unflatten_optimizer_state(tensors: dict[str, torch.Tensor], meta: dict) -> d
 
 def write_checkpoint_files(tmp_dir: Path, payload: dict[str, Any]) -> None:
     """Rank 0: write model, EMA, optimizer, objective and config files into `tmp_dir`."""
-    save_tensors(tmp_dir / "model.safetensors", payload["model"])
-    save_tensors(tmp_dir / "ema.safetensors", payload["ema"])
+    from arforcing.models import CDiTConfig
+    from arforcing.models.checkpoint import save_model
+
+    if isinstance(payload.get("model_config"), CDiTConfig):
+        save_model(tmp_dir, payload["model"], payload["model_config"], ema=payload["ema"],
+                   metadata={"step": payload["step"]})
+    else:  # a model that is not a CDiT (tests, future architectures): plain weights
+        save_tensors(tmp_dir / "model.safetensors", payload["model"])
+        save_tensors(tmp_dir / "ema.safetensors", payload["ema"])
     opt_tensors, opt_meta = flatten_optimizer_state(payload["optimizer"])
     save_tensors(tmp_dir / "optimizer.safetensors", opt_tensors)
     atomic_write_json(tmp_dir / "optimizer.json", opt_meta)

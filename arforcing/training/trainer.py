@@ -252,7 +252,8 @@ class Trainer:
         if env.is_main:
             tmp.mkdir(parents=True, exist_ok=True)
             ckpt.write_checkpoint_files(tmp, {
-                "model": model_sd, "ema": ema_sd, "optimizer": optim_sd,
+                "model": model_sd, "ema": ema_sd, "optimizer": optim_sd, "step": self.step,
+                "model_config": getattr(unwrap(self.wrapped), "config", None),
                 "objective": self.objective.state_dict(), "config_yaml": dump_config(self.cfg),
             })
         env.barrier()

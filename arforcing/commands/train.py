@@ -1,0 +1,48 @@
+"""`arforcing train --config FILE --out DIR [section.field=value ...]`: train (or resume) a run.
+
+Re-running the same command continues from DIR/checkpoints/latest. Under torchrun
+(`torchrun --nproc_per_node N -m arforcing train ...`) every rank runs this command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "train",
+        help="train a world model (parallel or AR Forcing schedule); re-run to resume",
+        description=(
+            "Train with the schedule of the config's `objective.name` (parallel | ar_forcing). "
+            "Writes DIR/metrics.jsonl, DIR/checkpoints/ (latest + numbered keeps) and DIR/tb. "
+            "Re-running the same command resumes exactly from DIR/checkpoints/latest."
+        ),
+    )
+    p.add_argument("--config", required=True, help="YAML config (see configs/ and docs/training.md)")
+    p.add_argument("--out", required=True, help="run directory (created; resumed if it holds a checkpoint)")
+    p.add_argument("overrides", nargs="*", metavar="section.field=value",
+                   help="config overrides, e.g. train.max_steps=100 objective.len_traj_pred=8")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from arforcing.config import load_config
+    from arforcing.training.build import build_components
+    from arforcing.training.trainer import NonFiniteLossError, Trainer
+
+    cfg = load_config(args.config, args.overrides)
+    components = build_components(cfg)
+    trainer = Trainer(cfg, out_dir=args.out, **components)
+    try:
+        result = trainer.fit()
+    except NonFiniteLossError as err:
+        print(f"arforcing train: error: {err}", file=sys.stderr)
+        return 1
+    if getattr(trainer, "env", None) is None or trainer.env.is_main:
+        where = result.checkpoint if result.checkpoint else "(no checkpoint)"
+        loss = result.last_metrics.get("loss")
+        tail = f", last loss {loss:.4f}" if loss is not None else ""
+        print(f"arforcing train: step {result.step}/{cfg.train.max_steps}{tail}; checkpoint {where}")
+    return 0

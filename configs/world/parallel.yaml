@@ -1,0 +1,4 @@
+# Parallel (NWM) supervision on the embedded world, CPU scale.
+base: base.yaml
+objective:
+  name: parallel
