@@ -35,8 +35,8 @@ def test_closed_loop_end_to_end_and_resume(world_root, tmp_path):
     out = cl.evaluate_closed_loop(model, world_root, DATASET, tmp_path, CFG, progress=False)
     doc = json.loads((tmp_path / f"closed_loop_{DATASET}.json").read_text())
     assert doc["schema"] == "arforcing.eval.closed_loop/1" and doc == json.loads(json.dumps(out))
-    assert set(doc["goals"]) == {"2", "4"}
-    g2 = doc["goals"]["2"]
+    assert set(doc["horizons"]) == {"2", "4"}  # goal distances in seconds
+    g2 = doc["horizons"]["2"]
     assert g2["goal_frames"] == 8 and g2["n"] == 2
     assert set(g2["metrics"]) == {"success", "spl", "final_dist", "final_yaw_err", "collisions"}
     for ep in doc["episodes"]:
@@ -44,8 +44,9 @@ def test_closed_loop_end_to_end_and_resume(world_root, tmp_path):
         assert m["success"] in (0.0, 1.0) and 0.0 <= m["spl"] <= m["success"] + 1e-12
         assert m["final_dist"] >= 0 and 0 <= m["final_yaw_err"] <= math.pi
         assert 1 <= ep["steps"] <= ep["budget"] == math.ceil(1.5 * ep["goal_frames"])
-        assert len(ep["driven"]) == ep["steps"] + 1 and ep["driven"][0] == [0.0, 0.0, 0.0]
-        assert len(ep["reference"]) == ep["goal_frames"] + 1
+        assert len(ep["positions"]) == len(ep["yaw"]) == ep["steps"] + 1 and ep["positions"][0] == [0.0, 0.0]
+        assert len(ep["reference_positions"]) == ep["goal_frames"] + 1
+        assert ep["goal"][:2] == ep["reference_positions"][-1] and ep["success"] == bool(m["success"])
         # every decision is one CEM batch of 6 candidates x 1 repeat, 8 steps
         assert ep["decisions"] == math.ceil(ep["steps"] / 8) or m["success"] == 1.0
     assert len(calls) == sum(ep["decisions"] for ep in doc["episodes"])
@@ -70,7 +71,7 @@ def test_executed_motion_follows_the_plan(world_root):
     cfg = cl.ClosedLoopConfig(goals_s=(4,), execute=4, budget_factor=0.5, cost="latent", cem=CEMConfig(3, 2, 1, 1))
     rec = cl.run_episode(world_for(name), tiny_planning_model(), LatentMSECost(), cfg, prior, ep, trajs[name],
                          torch.Generator().manual_seed(0))
-    driven = np.array(rec["driven"])
+    driven = np.column_stack([rec["positions"], rec["yaw"]])
     assert rec["steps"] == 8 and rec["decisions"] == 2
     steps = np.linalg.norm(np.diff(driven[:, :2], axis=0), axis=1)
     if rec["metrics"]["collisions"] == 0:
@@ -115,7 +116,7 @@ def test_cli_eval_closed_loop(world_root, tmp_path, capsys):
             "--repeats", "1", "--goals", "2", "--episodes", "1", "--steps", "2", "--no-progress"]
     assert main(args) == 0
     doc = json.loads((tmp_path / "out" / f"closed_loop_{DATASET}.json").read_text())
-    assert doc["goals"]["2"]["n"] == 1 and doc["config"]["execute"] == 8
+    assert doc["horizons"]["2"]["n"] == 1 and doc["config"]["execute"] == 8
     assert "closed-loop 2s (1 episodes)" in capsys.readouterr().out
     assert main(args[:-1] + ["--execute", "0", "--no-progress"]) == 2
     assert "execute must be in 1..8" in capsys.readouterr().err

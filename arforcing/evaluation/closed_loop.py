@@ -145,8 +145,9 @@ class _Observer:
 
 def run_episode(world, model: PlanningModel, cost: PlanningCost, cfg: ClosedLoopConfig, prior: PlanPrior,
                 episode: Episode, traj: Trajectory, generator: torch.Generator) -> dict:
-    """Drive one episode in `world` (see module doc); returns its record (poses in spacing units,
-    in the frame of the start pose)."""
+    """Drive one episode in `world` (see module doc); returns its record. Poses (`positions`/`yaw`
+    driven, `reference_*` the logged route, `goal` [x, y, yaw]) are in spacing units in the frame
+    of the start pose."""
     spacing = world.spacing
     k, K = episode.goal_frames, cfg.context_size
     start, goal = _pose(traj, episode.start), _pose(traj, episode.start + k)
@@ -181,9 +182,12 @@ def run_episode(world, model: PlanningModel, cost: PlanningCost, cfg: ClosedLoop
     reference = float(np.linalg.norm(np.diff(seg, axis=0), axis=1).sum()) / spacing
     final = _in_frame(goal, pose)
     success = float(reached)
-    local = lambda p: _in_frame(start, p)  # noqa: E731
+    units = np.array([spacing, spacing, 1.0])
+    driven_local = np.stack([_in_frame(start, p) for p in driven_arr]) / units
+    ref_local = np.stack([_in_frame(start, _pose(traj, i)) for i in range(episode.start, episode.start + k + 1)]) / units
     return {
         "index": episode.index, "traj": episode.traj, "start": episode.start, "goal_frames": k,
+        "success": bool(reached),
         "metrics": {
             "success": success,
             "spl": success * reference / max(path, reference) if max(path, reference) > 0 else success,
@@ -193,10 +197,14 @@ def run_episode(world, model: PlanningModel, cost: PlanningCost, cfg: ClosedLoop
         },
         "steps": steps, "budget": budget, "decisions": decisions, "path_length": round(path, 6),
         "reference_length": round(reference, 6),
-        "driven": np.round([local(p) / [spacing, spacing, 1.0] for p in driven_arr], 6).tolist(),
-        "reference": np.round([local(_pose(traj, i)) / [spacing, spacing, 1.0]
-                               for i in range(episode.start, episode.start + k + 1)], 6).tolist(),
+        "positions": _r(driven_local[:, :2]), "yaw": _r(driven_local[:, 2]),
+        "reference_positions": _r(ref_local[:, :2]), "reference_yaw": _r(ref_local[:, 2]),
+        "goal": _r(ref_local[-1]),
     }
+
+
+def _r(x: np.ndarray) -> list:
+    return np.round(x, 6).tolist()
 
 
 def world_factory_for(root: str | Path, dataset: str) -> Callable[[str], object]:
@@ -273,7 +281,7 @@ def evaluate_closed_loop(
                              "metrics": summarize({n: [r["metrics"][n] for r in recs] for n in names}, cfg.seed)}
     out = {
         "schema": SCHEMA, "dataset": {"name": dataset, **spec.to_dict()}, "split": split, "model": model.identity,
-        "config": cfg.to_dict(), "cost": {"name": cost.name, "source": cost.source}, "goals": summary,
+        "config": cfg.to_dict(), "cost": {"name": cost.name, "source": cost.source}, "horizons": summary,
         "seeds": {"seed": cfg.seed, "episodes": "numpy default_rng([seed, goal_frames]) choice",
                   "per_episode_generator": "sha256(seed:closed_loop:goal_frames:index) -> torch.Generator"},
         "command": command, "versions": versions(), "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
@@ -307,7 +315,7 @@ def run_closed_loop_command(args: argparse.Namespace) -> int:
     result = evaluate_closed_loop(model, args.data, args.dataset, args.out, replace(cfg, cem=cem, prior=prior),
                                   splits=args.splits, split=args.split, alexnet_weights=args.alexnet_weights,
                                   command=command_line(args, "closed-loop"), progress=not args.no_progress)
-    for g, entry in result["goals"].items():
+    for g, entry in result["horizons"].items():
         cells = " ".join(f"{k}={v['mean']:.3g}" for k, v in entry["metrics"].items() if v)
         print(f"{args.dataset} closed-loop {g}s ({entry['n']} episodes): {cells}")
     print(f"wrote {Path(args.out) / f'closed_loop_{args.dataset}.json'}")
