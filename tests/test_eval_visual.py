@@ -238,3 +238,55 @@ def test_bad_input_fails_before_any_prediction(dataset, tmp_path):
     with pytest.raises(ValueError, match="upsample"):
         run_visual_eval(Big(), _cfg(dataset), tmp_path, suite=_suite(), progress=False)
     assert pred.calls == []
+
+
+def _tiny_checkpoint(path):
+    """A random nano CDiT on 16 px pixel latents, saved as a model dir with its training config."""
+    from arforcing.config import Config, dump_config
+    from arforcing.models import CDiT_models
+    from arforcing.models.checkpoint import save_model
+
+    cfg = Config()
+    cfg.model.name, cfg.model.input_size, cfg.model.in_channels, cfg.model.context_size = "CDiT-N/2", SIZE, 3, 2
+    cfg.data.tokenizer, cfg.data.image_size = "pixel", SIZE
+    cfg.objective.name, cfg.objective.len_traj_pred = "ar_forcing", 4
+    model = CDiT_models["CDiT-N/2"](input_size=SIZE, context_size=2, in_channels=3,
+                                    generator=torch.Generator().manual_seed(0))
+    save_model(path, model)
+    (path / "config.yaml").write_text(dump_config(cfg))
+    return path
+
+
+def test_cli_eval_visual_compare_and_report_with_a_real_tiny_checkpoint(dataset, tmp_path, monkeypatch, capsys):
+    from arforcing.cli import main
+
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "no_weights"))  # LPIPS weights absent -> skipped
+    ckpt = _tiny_checkpoint(tmp_path / "ckpt")
+    common = ["eval", "visual", "--checkpoint", str(ckpt), "--data", str(dataset), "--dataset", DATASET,
+              "--mode", "rollout", "--fps", "4", "--horizons", "1,2", "--metrics", "psnr,ssim,lpips",
+              "--steps", "2", "--n-boot", "100", "--no-progress", "--video-samples", "1"]
+    assert main(common + ["--out", str(tmp_path / "a")]) == 0
+    err = capsys.readouterr().err
+    assert "metric lpips SKIPPED" in err and "alexnet-owt-7be5be79.pth" in err
+    res = json.loads((tmp_path / "a" / f"visual_{DATASET}_rollout_4fps.json").read_text())
+    assert "lpips" in res["skipped_metrics"] and "lpips" not in res["models"]["model"]["results"]
+    assert res["models"]["model"]["checkpoint_sha256"] == __import__("hashlib").sha256(
+        (ckpt / "model.safetensors").read_bytes()).hexdigest()
+    assert res["len_traj_pred"] == 4 and res["inside_training_length"] == [True, False]
+    assert res["command"].startswith("arforcing eval visual --checkpoint") and "--steps 2" in res["command"]
+    assert main(common + ["--out", str(tmp_path / "b"), "--seed", "1"]) == 0
+
+    assert main(["eval", "compare", str(tmp_path / "a" / f"visual_{DATASET}_rollout_4fps.json"),
+                 str(tmp_path / "b" / f"visual_{DATASET}_rollout_4fps.json"), "--out", str(tmp_path / "c.json")]) == 0
+    cmp = json.loads((tmp_path / "c.json").read_text())
+    assert cmp["n_common"] == 3 and cmp["same_seed"] is False and set(cmp["a_minus_b"]) == {"psnr", "ssim"}
+
+    assert main(["report", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "r.html")]) == 0
+    page = (tmp_path / "r.html").read_text()
+    assert page.count('class="metric-plot"') == 2 and 'class="rollout-video"' in page and "a − b" in page
+    assert page.count("LPIPS (AlexNet) absent in run") == 2  # skipped metric: said so, no plot, no number
+
+    # bad input through the CLI: clear message, exit code 2, before any prediction
+    bad = [a if a != "psnr,ssim,lpips" else "psnr,foo" for a in common]
+    assert main(bad + ["--out", str(tmp_path / "d")]) == 2
+    assert "valid metrics" in capsys.readouterr().err

@@ -80,6 +80,7 @@ class VisualEvalConfig:
     save_images: bool = False
     video_samples: int = 2  # observations whose full prediction is kept for the report
     mean_frame_max: int = 4000
+    strict_metrics: bool = False  # a metric without weights is an error instead of being skipped
     weights: MetricWeights = field(default_factory=MetricWeights)
 
     def goals(self) -> int:
@@ -110,7 +111,7 @@ class _Evaluator:
     """State of one evaluation run; `run()` does the work (see module docstring)."""
 
     def __init__(self, predictor: Predictor, cfg: VisualEvalConfig, out_dir: Path, suite: MetricSuite | None,
-                 command: str | None, progress: bool):
+                 command: str | None, progress: bool, device: str = "cpu"):
         self.p, self.cfg, self.out, self.command, self.progress = predictor, cfg, Path(out_dir), command, progress
         metric_names = parse_metric_names(cfg.metrics)  # unknown names fail before anything loads
         self.baselines = parse_baselines(cfg.baselines)
@@ -122,7 +123,9 @@ class _Evaluator:
             self.paths, self.plan, predictor.context_size, split=cfg.split, index=cfg.index,
             index_stride=cfg.index_stride, max_samples=cfg.max_samples)
         self._check_resolution()
-        self.suite = suite if suite is not None else MetricSuite(metric_names, weights=cfg.weights)
+        self.suite = suite if suite is not None else MetricSuite(metric_names, weights=cfg.weights, device=device)
+        if cfg.strict_metrics and self.suite.skipped:
+            raise ValueError("strict metrics: " + "; ".join(f"{k}: {v}" for k, v in self.suite.skipped.items()))
         if tuple(self.suite.names) != metric_names:
             raise ValueError(f"metric suite has {self.suite.names}, config asks for {metric_names}")
         self.work = self.out / "work" / f"{cfg.dataset}_{self.plan.name}"
@@ -144,7 +147,7 @@ class _Evaluator:
     # ------------------------------------------------------------------ resumability
     def _run_record(self) -> dict:
         cfg = asdict(self.cfg)
-        for key in ("batch_size", "n_boot", "save_images", "video_samples"):  # do not change the samples
+        for key in ("batch_size", "n_boot", "save_images", "video_samples", "strict_metrics", "weights"):
             cfg.pop(key)
         return {"config": cfg, "model": self.p.identity(), "uids": [o.uid for o in self.obs],
                 "metrics": self.suite.describe(), "goals": self.goals}
@@ -321,9 +324,10 @@ def _versions() -> dict:
 
 
 def run_visual_eval(predictor: Predictor, cfg: VisualEvalConfig, out_dir: str | Path, *,
-                    suite: MetricSuite | None = None, command: str | None = None, progress: bool = True) -> dict:
+                    suite: MetricSuite | None = None, command: str | None = None, progress: bool = True,
+                    device: str = "cpu") -> dict:
     """Evaluate `predictor` and the baselines; write and return the result dict (see module docstring).
 
     `suite` replaces the metric suite built from `cfg.metrics` (tests inject stand-in networks).
     """
-    return _Evaluator(predictor, cfg, Path(out_dir), suite, command, progress).run()
+    return _Evaluator(predictor, cfg, Path(out_dir), suite, command, progress, device).run()

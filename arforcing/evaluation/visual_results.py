@@ -168,3 +168,55 @@ def per_sample_block(merged: dict[str, np.ndarray], stream_names: Sequence[str])
     for stream in stream_names:
         block[stream] = {name: per_unit(merged, stream, name).tolist() for name in metrics_of.get(stream, [])}
     return block
+
+
+def compare_models(a: dict, b: dict, *, seed: int = 0, n_boot: int = 2000) -> dict[str, list[dict]]:
+    """Paired model-A minus model-B differences on the observations both JSONs scored."""
+    pa, pb = a.get("per_sample", {}), b.get("per_sample", {})
+    in_b = set(pb.get("uids", []))
+    common = [u for u in pa.get("uids", []) if u in in_b]
+    if not common or a["horizons_s"] != b["horizons_s"]:
+        return {}
+    ia = {u: k for k, u in enumerate(pa["uids"])}
+    ib = {u: k for k, u in enumerate(pb["uids"])}
+    out = {}
+    for metric, values in pa.get("model", {}).items():
+        if metric not in pb.get("model", {}):
+            continue
+        va = np.array([values[ia[u]] for u in common])
+        vb = np.array([pb["model"][metric][ib[u]] for u in common])
+        diffs = stats.paired_difference(va, vb, seed=seed, n_boot=n_boot)
+        out[metric] = [{"horizon_s": h, **stats.difference_entry(d, METRICS[metric].higher_is_better)}
+                       for h, d in zip(a["horizons_s"], diffs)]
+    return out
+
+
+def compare_results(a: dict, b: dict, *, seed: int = 0, n_boot: int = 2000) -> dict:
+    """`eval compare`: paired differences of model A minus model B (two visual eval JSONs).
+
+    Both must be the same dataset, mode and horizons; only observations scored by both count.
+    `same_seed` says whether the two runs also drew the same per-sample noise.
+    """
+    for key in ("dataset", "mode_name", "horizons_s"):
+        if a.get(key) != b.get(key):
+            raise ValueError(f"cannot compare: {key} differs ({a.get(key)!r} vs {b.get(key)!r})")
+    ua, ub = a.get("per_sample", {}).get("uids", []), set(b.get("per_sample", {}).get("uids", []))
+    common = [u for u in ua if u in ub]
+    if not common:
+        raise ValueError("cannot compare: the two runs share no scored observation")
+    return {
+        "schema": "arforcing.eval.compare/1",
+        "dataset": a["dataset"],
+        "mode_name": a["mode_name"],
+        "horizons_s": a["horizons_s"],
+        "a": a["models"]["model"].get("checkpoint"),
+        "b": b["models"]["model"].get("checkpoint"),
+        "a_sha256": a["models"]["model"].get("checkpoint_sha256"),
+        "b_sha256": b["models"]["model"].get("checkpoint_sha256"),
+        "n_common": len(common),
+        "n_a": len(ua),
+        "n_b": len(ub),
+        "same_seed": a.get("seeds", {}).get("sample_seed") == b.get("seeds", {}).get("sample_seed"),
+        "bootstrap": {"seed": seed, "n_boot": n_boot},
+        "a_minus_b": compare_models(a, b, seed=seed, n_boot=n_boot),
+    }

@@ -1,0 +1,174 @@
+"""`arforcing eval visual|compare` (and `eval plan` etc. when the planning modules provide them).
+
+    arforcing eval visual --checkpoint DIR --data ROOT --dataset NAME [--mode time|rollout] [--fps 4|1]
+        [--horizons 1,2,4,8,16] [--goals-per-obs 4] [--metrics psnr,ssim,lpips,dreamsim,fid]
+        [--sampler ddim --steps 10] [--seed S] [--baselines copy_last,mean_frame] --out DIR
+    arforcing eval compare A.json B.json --out C.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import json
+import shlex
+
+# Modules of other components that may add `eval` subcommands through a `register_*` function.
+_EXTENSIONS = (("arforcing.evaluation.planning", "register_plan"),
+               ("arforcing.evaluation.closed_loop", "register_closed_loop"))
+
+
+def _floats(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from err
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("eval", help="evaluate a world model (visual quality, planning)",
+                              description="Evaluation subcommands; each writes JSON that `arforcing report` renders.")
+    sub = p.add_subparsers(dest="eval_command", metavar="EVAL")
+    _register_visual(sub)
+    _register_compare(sub)
+    for module_name, func_name in _EXTENSIONS:
+        if importlib.util.find_spec(module_name) is not None:
+            hook = getattr(importlib.import_module(module_name), func_name, None)
+            if hook is not None:
+                hook(sub)
+    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
+
+
+def _register_visual(sub) -> None:
+    v = sub.add_parser("visual", help="NWM-style visual long-horizon evaluation with trivial baselines",
+                       description="Predict future frames (time: one direct jump; rollout: autoregressive) on the "
+                                   "eval index of a split and score them per horizon, next to copy-last and "
+                                   "mean-frame baselines. Resumable: re-run the same command to continue.")
+    v.add_argument("--checkpoint", required=True, help="training run / checkpoint dir or a model dir (config.json)")
+    v.add_argument("--data", required=True, help="dataset root (GNM/NWM format)")
+    v.add_argument("--dataset", required=True, help="dataset name under ROOT")
+    v.add_argument("--out", required=True, help="output directory (JSON, work files, images)")
+    v.add_argument("--mode", choices=("time", "rollout"), default="time")
+    v.add_argument("--fps", type=int, default=4, help="rollout frame rate: 4 (64 steps to 16 s) or 1 (16 steps)")
+    v.add_argument("--horizons", type=_floats, default=(1, 2, 4, 8, 16), help="seconds, comma-separated")
+    v.add_argument("--goals-per-obs", type=int, default=None,
+                   help="generations per observation (default 4 in time mode, 1 in rollout mode)")
+    v.add_argument("--metrics", default="psnr,ssim,lpips,dreamsim,fid")
+    v.add_argument("--baselines", default="copy_last,mean_frame", help="'none' for no baselines")
+    v.add_argument("--sampler", choices=("ddim", "ddpm"), default="ddim")
+    v.add_argument("--steps", default="10", help="sampling steps (respaced chain), e.g. 10, 25, 250")
+    v.add_argument("--seed", type=int, default=0)
+    v.add_argument("--split", default="test")
+    v.add_argument("--splits", default=None, help="splits folder (NWM checkout layout); default ROOT/data_splits")
+    v.add_argument("--index", default=None,
+                   help="eval index pickle, or 'generate'; default: the split's time.pkl/rollout.pkl if present")
+    v.add_argument("--index-stride", type=int, default=16, help="stride of a generated index")
+    v.add_argument("--max-samples", type=int, default=None, help="evenly spaced subset of the index")
+    v.add_argument("--batch-size", type=int, default=8, help="observations per batch (and per result shard)")
+    v.add_argument("--actions", choices=("train", "nwm_compat"), default="train",
+                   help="rollout actions: training meaning (default) or NWM's public-eval deltas")
+    v.add_argument("--context-update", choices=("latent", "pixel_roundtrip"), default="latent",
+                   help="rollout context: sampled latent, or decode-clamp-encode as NWM's evaluation")
+    v.add_argument("--which", choices=("ema", "model"), default="ema", help="weights to evaluate")
+    v.add_argument("--device", default="cpu")
+    v.add_argument("--tokenizer", default=None, help="model dirs without a training config only")
+    v.add_argument("--tokenizer-path", default=None, help="model dirs without a training config only")
+    v.add_argument("--image-size", type=int, default=None, help="model dirs without a training config only")
+    v.add_argument("--alexnet-weights", default=None, help="torchvision alexnet-owt-7be5be79.pth (LPIPS)")
+    v.add_argument("--inception-weights", default=None, help="weights-inception-2015-12-05-6726825d.pth (FID)")
+    v.add_argument("--dreamsim-cache", default=None, help="DreamSim cache_dir with its weights")
+    v.add_argument("--strict-metrics", action="store_true", help="fail instead of skipping a metric without weights")
+    v.add_argument("--n-boot", type=int, default=2000, help="bootstrap resamples")
+    v.add_argument("--save-images", action="store_true", help="write PNGs of generated and ground-truth frames")
+    v.add_argument("--video-samples", type=int, default=2, help="observations kept for the report's videos")
+    v.add_argument("--no-progress", action="store_true")
+    v.set_defaults(func=run_visual)
+
+
+def _register_compare(sub) -> None:
+    c = sub.add_parser("compare", help="paired comparison of two visual evaluations (A - B with CIs)")
+    c.add_argument("a", help="visual_<dataset>_<mode>.json of model A")
+    c.add_argument("b", help="the same file of model B (same dataset, mode, samples)")
+    c.add_argument("--out", required=True, help="output JSON")
+    c.add_argument("--seed", type=int, default=0, help="bootstrap seed")
+    c.add_argument("--n-boot", type=int, default=2000)
+    c.set_defaults(func=run_compare)
+
+
+def run_visual(args: argparse.Namespace) -> int:
+    from arforcing.evaluation.baselines import parse_baselines
+    from arforcing.evaluation.visual import VisualEvalConfig, run_visual_eval
+    from arforcing.evaluation.world_model import CheckpointPredictor, load_world_model
+    from arforcing.metrics import MetricWeights, parse_metric_names
+
+    metrics = parse_metric_names(args.metrics)  # cheap checks first: nothing is loaded yet
+    baselines = parse_baselines(args.baselines)
+    steps = int(args.steps) if args.steps.isdigit() else args.steps
+    cfg = VisualEvalConfig(
+        root=args.data, dataset=args.dataset, mode=args.mode, fps=args.fps, horizons=args.horizons,
+        goals_per_obs=args.goals_per_obs, metrics=metrics, baselines=baselines, sampler=args.sampler, steps=steps,
+        seed=args.seed, batch_size=args.batch_size, split=args.split, splits_dir=args.splits, index=args.index,
+        index_stride=args.index_stride, max_samples=args.max_samples, actions=args.actions, n_boot=args.n_boot,
+        save_images=args.save_images, video_samples=args.video_samples, strict_metrics=args.strict_metrics,
+        weights=MetricWeights(args.alexnet_weights, args.inception_weights, args.dreamsim_cache))
+    wm = load_world_model(args.checkpoint, which=args.which, device=args.device, tokenizer=args.tokenizer,
+                          tokenizer_path=args.tokenizer_path, image_size=args.image_size)
+    predictor = CheckpointPredictor(wm, sampler=args.sampler, steps=steps, context_update=args.context_update,
+                                    checkpoint=args.checkpoint, device=args.device)
+    result = run_visual_eval(predictor, cfg, args.out, command=_command_of(args), progress=not args.no_progress,
+                             device=args.device)
+    _print_summary(result)
+    return 0
+
+
+def _command_of(args: argparse.Namespace) -> str:
+    """The full command line, every option spelled out (defaults included), to reproduce the run."""
+    skip = {"func", "command", "eval_command", "no_progress"}
+    parts = ["arforcing", "eval", "visual"]
+    for key, value in vars(args).items():
+        if key in skip or value is None or value is False:
+            continue
+        flag = "--" + key.replace("_", "-")
+        if value is True:
+            parts.append(flag)
+        else:
+            parts += [flag, ",".join(f"{v:g}" for v in value) if isinstance(value, tuple) else str(value)]
+    return " ".join(shlex.quote(p) for p in parts)
+
+
+def _print_summary(result: dict) -> None:
+    horizons = result["horizons_s"]
+    print(f"{result['dataset']} {result['mode_name']}: {result['n_observations']} observations")
+    for metric, info in result["metrics"].items():
+        if info["status"] != "ok":
+            print(f"  {metric}: SKIPPED ({info['reason']})")
+            continue
+        for name, model in result["models"].items():
+            rows = model["results"].get(metric, {}).get("per_horizon", [])
+            cells = " ".join(f"{h:g}s={r['mean']:.4g}" if r["mean"] is not None else f"{h:g}s=absent"
+                             for h, r in zip(horizons, rows))
+            print(f"  {metric:8s} {name:11s} {cells}")
+    for path in result["examples"]:
+        print(f"  example: {path}")
+
+
+def run_compare(args: argparse.Namespace) -> int:
+    from arforcing.evaluation.visual_results import compare_results
+    from arforcing.utils.io import atomic_write_json
+
+    loaded = []
+    for path in (args.a, args.b):
+        try:
+            with open(path, encoding="utf-8") as f:
+                loaded.append(json.load(f))
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{path}: not valid JSON ({err})") from err
+    result = compare_results(*loaded, seed=args.seed, n_boot=args.n_boot)
+    result["a_file"], result["b_file"] = args.a, args.b
+    atomic_write_json(args.out, result)
+    for metric, rows in result["a_minus_b"].items():
+        cells = " ".join(f"{r['horizon_s']:g}s={r['mean']:+.4g}[{r['ci_low']:+.3g},{r['ci_high']:+.3g}]" for r in rows)
+        print(f"{metric:8s} A-B {cells}")
+    print(f"wrote {args.out} ({result['n_common']} common observations)")
+    return 0

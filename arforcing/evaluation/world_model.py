@@ -1,0 +1,182 @@
+"""A trained world model ready for evaluation: weights + diffusion + tokenizer + what it was trained on.
+
+`load_world_model(path)` accepts
+- a training run: the run dir, its `checkpoints/`, `latest` or a `step_*` dir (config.yaml inside);
+- a model directory written by `save_model` (config.json), e.g. an imported NWM checkpoint. Such a
+  directory has no training config; the tokenizer and image size then come from `config.yaml` next
+  to it if present, else from `overrides` (NWM's own setting, sd-vae at 8x the latent size, is the
+  default for 4-channel models).
+`CheckpointPredictor` adapts it to the visual evaluation's `Predictor` protocol.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import torch
+
+from arforcing.config import Config, load_config
+
+
+@dataclass
+class WorldModel:
+    model: torch.nn.Module
+    diffusion: object
+    tokenizer: object
+    config: Config  # training config (or the one reconstructed for a bare model dir)
+    weights_file: Path
+    weights_sha256: str
+    source: str  # "training-checkpoint" | "model-dir"
+
+    @property
+    def image_size(self) -> int:
+        return self.config.data.image_size
+
+    @property
+    def context_size(self) -> int:
+        return self.config.model.context_size
+
+    @property
+    def len_traj_pred(self) -> int:
+        """Frames of the longest autoregressive window trained on (1 for parallel supervision)."""
+        obj = self.config.objective
+        if obj.name != "ar_forcing":
+            return 1
+        return max([obj.len_traj_pred, *obj.len_traj_pred_choices])
+
+
+def sha256_file(path: str | Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _model_dir_config(directory: Path, overrides: dict) -> Config:
+    from arforcing.models.checkpoint import read_model_config
+
+    cdit, raw = read_model_config(directory)
+    for candidate in (directory / "config.yaml", directory.parent / "config.yaml"):
+        if candidate.is_file():
+            cfg = load_config(candidate)
+            break
+    else:
+        cfg = Config()
+        cfg.data.image_size = cdit.input_size * 8 if cdit.in_channels == 4 else cdit.input_size
+        cfg.data.tokenizer = "sd-vae" if cdit.in_channels == 4 else "pixel"
+        cfg.objective.name = "parallel"  # unknown training schedule: count it as no rollout training
+    m = cfg.model
+    m.input_size, m.context_size, m.in_channels = cdit.input_size, cdit.context_size, cdit.in_channels
+    m.learn_sigma, m.context_noise_embed = cdit.learn_sigma, cdit.context_noise_embed
+    for key, value in overrides.items():
+        setattr(cfg.data, key, value)
+    return cfg
+
+
+def load_world_model(path: str | Path, *, which: str = "ema", device: str | torch.device = "cpu",
+                     tokenizer: str | None = None, tokenizer_path: str | None = None,
+                     image_size: int | None = None) -> WorldModel:
+    """Load everything needed to sample from a checkpoint (see module docstring)."""
+    from arforcing.training.build import build_diffusion
+    from arforcing.training.data import build_tokenizer, check_latent_shape
+
+    path = Path(path)
+    overrides = {k: v for k, v in (("tokenizer", tokenizer), ("tokenizer_path", tokenizer_path),
+                                   ("image_size", image_size)) if v is not None}
+    if (path / "config.json").is_file() or (path.is_file() and path.name == "config.json"):
+        import sys
+
+        from arforcing.models.checkpoint import MODEL_FILE, load_model, read_model_config
+
+        directory = path if path.is_dir() else path.parent
+        cfg = _model_dir_config(directory, overrides)
+        _, raw = read_model_config(directory)
+        if which == "ema" and not raw.get("ema_file"):
+            print(f"note: {directory} has no EMA weights; evaluating its model weights", file=sys.stderr)
+            which = "model"
+        model, _ = load_model(directory, which=which, device=device)
+        weights = directory / (raw["ema_file"] if which == "ema" else MODEL_FILE)
+        source = "model-dir"
+    else:
+        from safetensors.torch import load_file
+
+        from arforcing.training.build import build_model
+        from arforcing.training.checkpoint import resolve_checkpoint
+
+        ckpt = resolve_checkpoint(path)
+        cfg = load_config(ckpt / "config.yaml")
+        for key, value in overrides.items():
+            if getattr(cfg.data, key) != value:
+                raise ValueError(f"{ckpt}: trained with data.{key} = {getattr(cfg.data, key)!r}; "
+                                 f"--{key.replace('_', '-')} {value!r} contradicts it")
+        if which not in ("ema", "model"):
+            raise ValueError(f"which must be 'ema' or 'model', got {which!r}")
+        weights = ckpt / f"{which}.safetensors"
+        if not weights.is_file():
+            raise FileNotFoundError(f"{weights}: checkpoint has no {which} weights")
+        model = build_model(cfg)
+        model.load_state_dict(load_file(str(weights)), strict=True)
+        model = model.to(device)
+        source = "training-checkpoint"
+    model.eval()
+    tok = build_tokenizer(cfg)
+    if hasattr(tok, "to"):
+        tok = tok.to(device)
+    # the model must be able to consume this tokenizer's latents at the configured image size
+    check_latent_shape(cfg, tok.latent_shape(cfg.data.image_size), f"tokenizer {tok.identity()} at {cfg.data.image_size} px")
+    return WorldModel(model, build_diffusion(cfg), tok, cfg, weights, sha256_file(weights), source)
+
+
+class CheckpointPredictor:
+    """`Predictor` over a `WorldModel`: encode context images, sample latents, decode to images."""
+
+    def __init__(self, wm: WorldModel, *, sampler: str = "ddim", steps: int | str | None = 10,
+                 context_update: str = "latent", checkpoint: str | Path | None = None, device="cpu"):
+        self.wm, self.sampler, self.steps, self.context_update = wm, sampler, steps, context_update
+        self.checkpoint = str(checkpoint) if checkpoint is not None else str(wm.weights_file.parent)
+        self.device = torch.device(device)
+        self.image_size, self.context_size, self.len_traj_pred = wm.image_size, wm.context_size, wm.len_traj_pred
+
+    def identity(self) -> dict:
+        cfg = self.wm.config
+        return {
+            "label": Path(self.checkpoint).name, "checkpoint": self.checkpoint, "checkpoint_kind": self.wm.source,
+            "weights_file": str(self.wm.weights_file), "checkpoint_sha256": self.wm.weights_sha256,
+            "tokenizer": self.wm.tokenizer.identity(), "image_size": self.image_size,
+            "context_size": self.context_size, "len_traj_pred": self.len_traj_pred,
+            "objective": cfg.objective.name, "parameterization": cfg.diffusion.parameterization,
+            "sampler": self.sampler, "steps": self.steps, "context_update": self.context_update,
+        }
+
+    def _encode(self, x_cond: torch.Tensor, generators: list[torch.Generator]) -> torch.Tensor:
+        b, k = x_cond.shape[:2]
+        # one generator per sample keeps a stochastic tokenizer's draws independent of batching
+        lat = [self.wm.tokenizer.encode(x_cond[i].to(self.device), generator=generators[i]) for i in range(b)]
+        return torch.stack(lat)
+
+    def _decode(self, latents: torch.Tensor) -> torch.Tensor:
+        return self.wm.tokenizer.decode(latents, size=self.image_size).clamp(-1, 1).float().cpu()
+
+    @torch.no_grad()
+    def predict_time(self, x_cond, y, rel_t, generators):
+        from arforcing.rollout import predict_time
+
+        lat = predict_time(self.wm.model, self.wm.diffusion, self._encode(x_cond, generators), y.to(self.device),
+                           rel_t.to(self.device), sampler=self.sampler, steps=self.steps, generator=generators)
+        return self._decode(lat)
+
+    @torch.no_grad()
+    def rollout(self, x_cond, actions, rel_t, generators, keep: Sequence[int] | None = None):
+        from arforcing.rollout import rollout
+
+        lat = rollout(self.wm.model, self.wm.diffusion, self._encode(x_cond, generators), actions.to(self.device),
+                      float(rel_t.reshape(-1)[0]), sampler=self.sampler, steps=self.steps, generator=generators,
+                      context_update=self.context_update, tokenizer=self.wm.tokenizer)
+        if keep is not None:
+            lat = lat[:, list(keep)]
+        b, n = lat.shape[:2]
+        return self._decode(lat.flatten(0, 1)).unflatten(0, (b, n))
