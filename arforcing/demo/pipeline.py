@@ -1,0 +1,297 @@
+"""`arforcing demo`: the whole experiment on the embedded world, stage by stage, resumable.
+
+Layout of the run directory DIR::
+
+    demo.json              the profile the directory was made with (a different one is refused)
+    data/                  the world's datasets (GNM/NWM format, splits, eval indices, world/ maps)
+    tokenizer/             the learned VAE (only when the profile's tokenizer is learned-vae)
+    latents/<env>/         latent cache of every environment
+    configs/<run>.yaml     the trainer config of every run (`arforcing train --config` reproduces it)
+    runs/pretrain_s<k>/    parallel pretraining of seed k (the "NWM checkpoint" of the fork)
+    runs/<arm>_s<k>/       every arm, forked from pretrain_s<k> (or from scratch)
+    eval/<run>/            visual_*.json, plan_*.json, closed_loop_*.json of each evaluated run
+    stages/*.json          stage markers (see stages.py)
+    summary.json           means, CIs and paired differences (see summary.py); per-stage timing
+    report.html            the HTML report (arforcing.report)
+
+Stages: world -> tokenizer -> latents -> pretrain (per seed) -> arms (per seed) -> eval (per run)
+-> summary -> report. Each stage is skipped when its marker is valid (stages.py) and resumes
+inside when it was interrupted (trainer checkpoints, evaluation shards, latent-cache flags).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Callable
+
+import torch
+
+from arforcing.demo import training as tr
+from arforcing.demo.evaluate import EvalTarget, build_suite, evaluate_run
+from arforcing.demo.profiles import DemoProfile, profile_dict, section_digest
+from arforcing.demo.stages import StagePlan, StageRunner
+from arforcing.demo.summary import TRAIN_GROUP, EvalRun, build_summary
+from arforcing.utils.io import atomic_write_json
+
+RUN_FORMAT = "arforcing.demo.run/1"
+
+
+def _log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def environments(p: DemoProfile) -> tuple[list[str], list[str]]:
+    """(training environments, held-out environments) of the profile's world."""
+    from arforcing.world.presets import get_env, get_preset
+
+    names = list(p.world.envs or get_preset(p.world.preset).envs)
+    return [n for n in names if not get_env(n).heldout], [n for n in names if get_env(n).heldout]
+
+
+def _check_run_dir(out: Path, p: DemoProfile) -> None:
+    """DIR/demo.json pins the profile: resuming with another one would mix incompatible results."""
+    path = out / "demo.json"
+    wanted = {"format": RUN_FORMAT, "profile": profile_dict(p), "digest": section_digest(profile_dict(p))}
+    if path.is_file():
+        old = json.loads(path.read_text())
+        if old.get("digest") != wanted["digest"]:
+            diff = sorted(k for k in wanted["profile"] if old.get("profile", {}).get(k) != wanted["profile"][k])
+            raise ValueError(f"{out} was made with a different demo profile ({old.get('profile', {}).get('name')!r}; "
+                             f"differs in: {', '.join(diff)}); use another --out or delete {out}")
+    else:
+        atomic_write_json(path, wanted)
+
+
+class Demo:
+    """One demo run; `run()` executes the stages (see module docstring)."""
+
+    def __init__(self, out: str | Path, p: DemoProfile, *, progress: bool = True, log: Callable[[str], None] = _log):
+        self.out, self.p, self.progress, self.log = Path(out), p, progress, log
+        self.root, self.latents = self.out / "data", self.out / "latents"
+        self.train_envs, self.heldout_envs = environments(p)
+        if not self.train_envs:
+            raise ValueError(f"profile {p.name!r}: the world has no training environment")
+        self.seeds = list(range(p.seeds))
+        self._suite = None
+
+    # ------------------------------------------------------------------ stage list and budgets
+    def run_names(self) -> list[tuple[str, int, object]]:
+        """(run name, seed, arm or None) of every trained run, in training order."""
+        runs = [(f"pretrain_s{s}", s, None) for s in self.seeds]
+        for k, s in enumerate(self.seeds):
+            runs += [(f"{a.name}_s{s}", s, a) for a in self.p.arms_for_seed(k)]
+        return runs
+
+    def eval_names(self) -> list[str]:
+        names = [n for n, _, a in self.run_names() if a is not None]
+        if self.p.eval.eval_fork_point:
+            names = [f"pretrain_s{s}" for s in self.seeds] + names
+        return names
+
+    def plans(self) -> list[StagePlan]:
+        b = self.p.budget_s
+        runs = self.run_names()
+        arm_runs = [(n, a) for n, _, a in runs if a is not None]
+        weight = {n: (self.p.train.pretrain_steps + self.p.train.fork_steps if a.init == "scratch"
+                      else self.p.train.fork_steps) for n, a in arm_runs}
+        total_w = sum(weight.values()) or 1
+        evals = self.eval_names()
+        plans = [StagePlan("world", "world", b.get("world", 60)), StagePlan("tokenizer", "tokenizer", b.get("tokenizer", 1)),
+                 StagePlan("latents", "latents", b.get("latents", 30))]
+        plans += [StagePlan(f"train_{n}", "pretrain", b.get("pretrain", 60) / len(self.seeds)) for n, _, a in runs
+                  if a is None]
+        plans += [StagePlan(f"train_{n}", "arms", b.get("arms", 60) * weight[n] / total_w) for n, _ in arm_runs]
+        plans += [StagePlan(f"eval_{n}", "eval", b.get("eval", 60) / len(evals)) for n in evals]
+        plans += [StagePlan("summary", "report", b.get("report", 10) / 2), StagePlan("report", "report", b.get("report", 10) / 2)]
+        return plans
+
+    # ------------------------------------------------------------------ stages
+    def _world(self) -> tuple[dict, list]:
+        from arforcing.data.check import check_dataset
+        from arforcing.world.generate import GenerateConfig, generate
+
+        w = self.p.world
+        cfg = GenerateConfig(out=self.root, preset=w.preset, envs=w.envs, trajectories=w.trajectories, frames=w.frames,
+                             size=w.size, seed=w.seed, overwrite=True, progress=self.progress)
+        manifest_file = self.root / "world" / "manifest.json"
+        reused = manifest_file.is_file() and _manifest_matches(json.loads(manifest_file.read_text()), cfg)
+        if reused:
+            self.log(f"world: {self.root} already holds these datasets; checking them")
+        else:
+            generate(cfg)
+        manifest = json.loads(manifest_file.read_text())
+        problems = []
+        for env in manifest["envs"]:
+            report = check_dataset(self.root, env, context_size=self.p.model.context_size, horizon=1)
+            if not report.ok:
+                problems.append(report.format())
+        if problems:
+            raise ValueError(f"{self.root}: the generated datasets fail `data check`:\n" + "\n".join(problems))
+        envs = {k: {f: v[f] for f in ("role", "train", "test", "eval_entries")} for k, v in manifest["envs"].items()}
+        return ({"reused": reused, "envs": envs, "eval_horizon": manifest["eval_horizon"], "size": manifest["size"]},
+                [manifest_file])
+
+    def tokenizer(self):
+        from arforcing.tokenizers import get_tokenizer
+
+        t = self.p.tokenizer
+        if t.name == "pixel":
+            return get_tokenizer("pixel", resolution=t.resolution)
+        return get_tokenizer(t.name, path=str(self.out / "tokenizer"))
+
+    def _tokenizer_stage(self) -> tuple[dict, list]:
+        t = self.p.tokenizer
+        if t.name == "pixel":
+            return {"name": "pixel", "identity": self.tokenizer().identity(), "path": ""}, []
+        if t.name != "learned-vae":
+            raise ValueError(f"tokenizer.name = {t.name!r}: the demo supports pixel or learned-vae")
+        from arforcing.cli import main
+
+        args = ["tokenizer", "train", "--data", str(self.root), "--datasets", ",".join(self.train_envs),
+                "--out", str(self.out / "tokenizer"), "--size", str(t.image_size), "--steps", str(t.vae_steps),
+                "--batch-size", str(t.vae_batch_size), "--lr", str(t.vae_lr), "--seed", "0",
+                "--channels", ",".join(map(str, t.vae_channels)), "--latent-channels", str(t.vae_latent_channels),
+                "--kl-weight", str(t.vae_kl_weight), "--edge-weight", str(t.vae_edge_weight),
+                "--max-frames", str(t.vae_max_frames), "--threads", str(self.p.train.num_threads), "--force"]
+        if main(args) != 0:
+            raise RuntimeError("arforcing " + " ".join(args) + " failed")
+        tok = self.tokenizer()
+        return {"name": t.name, "identity": tok.identity(), "path": str(self.out / "tokenizer")}, [self.out / "tokenizer"]
+
+    def _latents_stage(self) -> tuple[dict, list]:
+        from arforcing.data.format import DatasetPaths
+        from arforcing.data.latent_cache import build_latent_cache
+
+        tok = self.tokenizer()
+        outs, frames = [], 0
+        for env in self.train_envs + self.heldout_envs:
+            cache = build_latent_cache(DatasetPaths(self.root, env), tok, self.p.tokenizer.image_size, self.latents / env,
+                                       dtype=self.p.tokenizer.cache_dtype, progress=self.progress, log=self.log)
+            frames += cache.meta["n_frames"]
+            outs.append(self.latents / env / "meta.json")
+        return {"frames": frames, "latent_shape": list(tok.latent_shape(self.p.tokenizer.image_size)),
+                "tokenizer": tok.identity()}, outs
+
+    def _train_stage(self, name: str, seed: int, arm) -> tuple[dict, list]:
+        tok = self.tokenizer()
+        init = str(self.out / "runs" / f"pretrain_s{seed}") if arm is not None and arm.init == "pretrain" else ""
+        cfg = tr.run_config(self.p, arm=arm, seed=seed, root=self.root, latents=self.latents,
+                            tokenizer_path=str(self.out / "tokenizer") if self.p.tokenizer.name != "pixel" else "",
+                            latent_shape=tr.latent_geometry(self.p, tok), train_envs=self.train_envs,
+                            init_path=init, progress=self.progress)
+        run_dir = self.out / "runs" / name
+        result = tr.train_run(cfg, run_dir, self.out / "configs" / f"{name}.yaml")
+        result["extra_no_grad_forward_frames_per_step"] = tr.extra_forwards_per_step(self.p, arm)
+        return result, [run_dir / "checkpoints" / "latest"]
+
+    def suite(self):
+        if self._suite is None:
+            self._suite = build_suite(self.p)
+        return self._suite
+
+    def targets(self, eval_horizon: int) -> list[EvalTarget]:
+        envs = [(e, False) for e in self.train_envs] + ([(e, True) for e in self.heldout_envs] if self.p.eval.heldout else [])
+        return [EvalTarget(e, h, eval_horizon) for e, h in envs]
+
+    def _eval_stage(self, name: str, seed: int, eval_horizon: int) -> tuple[dict, list]:
+        eval_dir = self.out / "eval" / name
+        result = evaluate_run(self.p, self.out / "runs" / name, eval_dir, self.root, self.targets(eval_horizon), seed,
+                              self.suite(), progress=self.progress, command=f"arforcing demo --out {self.out} "
+                              f"--profile {self.p.name} --seeds {self.p.seeds}")
+        return result, [eval_dir / f for f in result["files"]]
+
+    # ------------------------------------------------------------------ the run
+    def run(self) -> dict:
+        self.out.mkdir(parents=True, exist_ok=True)
+        _check_run_dir(self.out, self.p)
+        tr.ensure_model_sizes()
+        torch.set_num_threads(self.p.train.num_threads)
+        runner = StageRunner(self.out, self.plans(), log=self.log)
+        world = runner.run("world", {"world": self.p.world}, self._world)
+        tok = runner.run("tokenizer", {"tokenizer": self.p.tokenizer, "world": world}, self._tokenizer_stage)
+        lat = runner.run("latents", {"tokenizer": tok, "world": world, "dtype": self.p.tokenizer.cache_dtype},
+                         self._latents_stage)
+        trained: dict[str, dict] = {}
+        for name, seed, arm in self.run_names():
+            parent = trained.get(f"pretrain_s{seed}", {}) if arm is not None and arm.init == "pretrain" else {}
+            inputs = {"model": self.p.model, "train": self.p.train, "arm": arm, "seed": seed, "latents": lat,
+                      "parent": parent.get("checkpoint")}
+            trained[name] = runner.run(f"train_{name}", inputs,
+                                       lambda n=name, s=seed, a=arm: self._train_stage(n, s, a))
+        evaluated = {}
+        for name in self.eval_names():
+            seed = int(name.rsplit("_s", 1)[1])
+            inputs = {"eval": self.p.eval, "trained": trained[name], "world": world}
+            evaluated[name] = runner.run(f"eval_{name}", inputs,
+                                         lambda n=name, s=seed: self._eval_stage(n, s, world["eval_horizon"]))
+        summary_inputs = {"evaluated": evaluated, "trained": trained}
+        runner.run("summary", summary_inputs, lambda: self._summary_stage(trained, runner))
+        runner.run("report", summary_inputs, self._report_stage)
+        summary = json.loads((self.out / "summary.json").read_text())
+        if any(r.status == "ran" for r in runner.records.values()):
+            summary["timing"] = runner.timing()  # now including the report stage
+            atomic_write_json(self.out / "summary.json", summary)
+        return summary
+
+    def _arm_of(self, run: str) -> str:
+        return "pretrained" if run.startswith("pretrain_s") else run.rsplit("_s", 1)[0]
+
+    def _summary_stage(self, trained: dict, runner: StageRunner) -> tuple[dict, list]:
+        runs = [EvalRun(self._arm_of(n), int(n.rsplit("_s", 1)[1]), self.out / "eval" / n) for n in self.eval_names()]
+        groups = {e: [e] for e in self.train_envs}
+        if len(self.train_envs) > 1:
+            groups[TRAIN_GROUP] = list(self.train_envs)
+        if self.p.eval.heldout:
+            groups.update({e: [e] for e in self.heldout_envs})
+        summary = build_summary(runs, groups, reference="parallel", seed=0, n_boot=self.p.eval.n_boot,
+                                extra={"profile": profile_dict(self.p), "arms": self._arms_block(trained),
+                                       "timing": runner.timing()})
+        atomic_write_json(self.out / "summary.json", summary)
+        return {"runs": len(runs)}, [self.out / "summary.json"]
+
+    def _arms_block(self, trained: dict) -> dict:
+        out: dict = {}
+        for name, seed, arm in self.run_names():
+            key = arm.name if arm is not None else "pretrained"
+            entry = out.setdefault(key, {"label": arm.label if arm else "parallel pretraining (fork point)",
+                                         "spec": profile_dict(arm) if arm else None, "runs": {}})
+            entry["runs"][f"s{seed}"] = trained[name]
+        forked = [r for n, _, a in self.run_names() if a is not None and a.init == "pretrain"
+                  for r in [trained[n]]]
+        out["_matched_compute"] = {
+            "optimizer_steps_equal": len({r["optimizer_steps"] for r in forked}) <= 1,
+            "supervised_frames_equal": len({r["supervised_frames"] for r in forked}) <= 1,
+            "note": "forked arms: same optimizer steps, same supervised frames (one forward-backward each); "
+                    "extra no-grad forwards of some context-update sources are listed per run",
+        }
+        return out
+
+    def _report_stage(self) -> tuple[dict, list]:
+        from arforcing.report.html import write_report
+
+        names = self.eval_names()
+        path = write_report([self.out / "eval" / n for n in names], self.out / "report.html",
+                            labels=[f"{self._arm_of(n)} s{n.rsplit('_s', 1)[1]}" for n in names],
+                            title=f"arforcing demo: profile {self.p.name}, {self.p.seeds} seed(s)")
+        return {"report": str(path)}, [path]
+
+
+def _manifest_matches(manifest: dict, cfg) -> bool:
+    """Does the world on disk have exactly the sizes `cfg` asks for?"""
+    r = cfg.resolved
+    try:
+        same = (manifest.get("seed") == cfg.seed and manifest.get("frames") == r.frames
+                and manifest.get("size", [None])[0] == r.size and sorted(manifest["envs"]) == sorted(r.envs))
+        for name, e in manifest["envs"].items():
+            want = r.heldout_trajectories if e["role"] == "heldout" else r.trajectories
+            same = same and e["trajectories"] == want
+    except (KeyError, TypeError):
+        return False
+    return bool(same)
+
+
+def run_demo(out: str | Path, profile: DemoProfile, *, progress: bool = True, log: Callable[[str], None] = _log) -> dict:
+    """Run (or resume) the demo into `out`; returns the summary dict (also DIR/summary.json)."""
+    return Demo(out, profile, progress=progress, log=log).run()

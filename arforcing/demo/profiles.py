@@ -1,0 +1,325 @@
+"""Demo profiles: every size, step count and evaluation budget of `arforcing demo` in one place.
+
+A profile is a tree of frozen dataclasses. `get_profile(name, overrides)` returns a profile with
+dotted overrides applied (`--set train.lr=3e-4 model.name=CDiT-T/4`), so a new base-model recipe
+(issue 8) drops in without code changes. `profile_digest` fingerprints what determines the
+results; the pipeline refuses to resume a run directory made with a different profile.
+
+Budgets: `budget_s` maps each stage to its wall-time budget on the reference machine (2-core CPU
+VM, no GPU, which delivers about one core of throughput in total). Step counts were chosen from
+measured step times (see `MEASURED` and benchmarks/RESULTS.md); the pipeline records the measured
+time of every stage in summary.json and warns when a stage overruns its budget.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import typing
+from dataclasses import dataclass, field, replace
+
+import yaml
+
+
+@dataclass(frozen=True)
+class WorldSpec:
+    """`arforcing.world.generate.GenerateConfig` fields (None = the preset's value)."""
+
+    preset: str = "quick"
+    envs: tuple[str, ...] | None = None
+    trajectories: int | None = None  # per training environment (held-out keeps the preset's ratio)
+    frames: int | None = None
+    size: int | None = None  # rendered frame height (width 4/3 of it)
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class TokenizerSpec:
+    name: str = "pixel"  # pixel | learned-vae
+    image_size: int = 32  # square images fed to the tokenizer (after the 4:3 centre crop)
+    resolution: int | None = None  # pixel: latent resolution (None = image_size)
+    # learned-vae: `arforcing tokenizer train` options
+    vae_channels: tuple[int, ...] = (32, 64, 128)
+    vae_latent_channels: int = 4
+    vae_steps: int = 1000
+    vae_batch_size: int = 16
+    vae_lr: float = 1e-3
+    vae_kl_weight: float = 1e-4
+    vae_edge_weight: float = 0.0
+    vae_max_frames: int = 20000
+    cache_dtype: str = "float16"
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    name: str = "CDiT-T/4"  # arforcing.models.CDiT_models key
+    context_size: int = 4
+    learn_sigma: bool = False
+    parameterization: str = "x0"  # eps | x0 | v
+    noise_schedule: str = "linear"
+    diffusion_steps: int = 1000
+
+
+@dataclass(frozen=True)
+class TrainSpec:
+    """Optimisation shared by pretraining and every arm (an arm may change only its objective)."""
+
+    lr: float = 5e-4
+    warmup_steps: int = 50
+    weight_decay: float = 0.0
+    grad_clip: float = 1.0
+    ema_decay: float = 0.995
+    ema_warmup: bool = True
+    batch_size: int = 16  # parallel: observations per optimizer step
+    goals_per_obs: int = 4  # parallel: targets per observation -> batch_size * goals_per_obs frames
+    min_goal: int = -16
+    max_goal: int = 16
+    pretrain_steps: int = 400
+    fork_steps: int = 200  # optimizer steps of every forked arm (equal across arms)
+    checkpoint_every: int = 100
+    num_threads: int = 2
+
+    @property
+    def frames_per_step(self) -> int:
+        """Supervised target frames per optimizer step; every arm gets exactly this many."""
+        return self.batch_size * self.goals_per_obs
+
+
+@dataclass(frozen=True)
+class ArmSpec:
+    """One training arm. `init`: "pretrain" (fork) or "scratch" (AR Forcing from scratch)."""
+
+    name: str
+    objective: str = "parallel"  # parallel | ar_forcing
+    len_traj_pred: int = 8
+    init: str = "pretrain"
+    context_update: str = "x0_same_t"
+    t_cap: int = 150
+    sampler_steps: int = 4
+    context_noise_max_t: int = 0
+    role: str = "core"  # core (every seed) | ablation | lever (first `extra_seeds` seeds)
+    label: str = ""
+
+
+@dataclass(frozen=True)
+class EvalSpec:
+    horizons_s: tuple[float, ...] = (1, 2, 4, 8, 16)
+    modes: tuple[str, ...] = ("time", "rollout")
+    rollout_fps: int = 4
+    samples: int = 8  # observations per environment and mode
+    goals_per_obs: int = 1  # time mode generations per observation
+    metrics: tuple[str, ...] = ("psnr", "ssim", "lpips", "dreamsim", "fid")
+    sampler: str = "ddim"
+    steps: int = 10
+    batch_size: int = 8
+    n_boot: int = 2000
+    video_samples: int = 2
+    # open-loop planning
+    plan_horizons_s: tuple[float, ...] = (2, 4)
+    plan_samples: int = 4
+    plan_cost: str = "auto"  # auto (lpips if its AlexNet weights are available, else latent) | latent | lpips
+    plan_candidates: int = 16
+    plan_elites: int = 4
+    plan_repeats: int = 1
+    plan_iters: int = 1
+    plan_steps: int = 5  # DDIM steps inside planning rollouts
+    # closed loop in the world
+    closed_loop_goals_s: tuple[float, ...] = (2,)  # goal distances (the goal = the pose k frames ahead)
+    closed_loop_episodes: int = 2  # per environment and goal distance
+    closed_loop_execute: int = 4  # planned steps executed before re-planning
+    closed_loop_budget_factor: float = 2.0  # step budget = factor x goal frames
+    eval_fork_point: bool = False  # also evaluate the pretrained checkpoint the arms start from
+    heldout: bool = True  # also evaluate on the held-out environment(s)
+
+
+@dataclass(frozen=True)
+class DemoProfile:
+    name: str
+    description: str
+    world: WorldSpec
+    tokenizer: TokenizerSpec
+    model: ModelSpec
+    train: TrainSpec
+    arms: tuple[ArmSpec, ...]
+    eval: EvalSpec
+    seeds: int = 1
+    extra_seeds: int = 1  # seeds that also run the ablation / lever arms
+    budget_s: dict[str, float] = field(default_factory=dict)
+
+    def arm(self, name: str) -> ArmSpec:
+        for a in self.arms:
+            if a.name == name:
+                return a
+        raise ValueError(f"profile {self.name!r} has no arm {name!r}; arms: {[a.name for a in self.arms]}")
+
+    def arms_for_seed(self, seed_index: int) -> tuple[ArmSpec, ...]:
+        return tuple(a for a in self.arms if a.role == "core" or seed_index < self.extra_seeds)
+
+
+# ------------------------------------------------------------------------------- the profiles
+CORE_ARMS = (
+    ArmSpec("parallel", "parallel", label="continued parallel"),
+    ArmSpec("ar_L8", "ar_forcing", len_traj_pred=8, label="AR Forcing L=8"),
+)
+FULL_EXTRA_ARMS = (
+    ArmSpec("ar_L4", "ar_forcing", len_traj_pred=4, role="ablation", label="AR Forcing L=4"),
+    ArmSpec("ar_L16", "ar_forcing", len_traj_pred=16, role="ablation", label="AR Forcing L=16"),
+    ArmSpec("ar_scratch_L8", "ar_forcing", len_traj_pred=8, init="scratch", role="ablation",
+            label="AR Forcing L=8 from scratch"),
+    ArmSpec("ar_L8_capped", "ar_forcing", len_traj_pred=8, context_update="x0_capped_t", role="lever",
+            label="AR Forcing L=8, x0 at t<=150"),
+    ArmSpec("ar_L8_sampler", "ar_forcing", len_traj_pred=8, context_update="sampler", role="lever",
+            label="AR Forcing L=8, 4-step DDIM context"),
+    ArmSpec("ar_L8_ctxnoise", "ar_forcing", len_traj_pred=8, context_noise_max_t=100, role="lever",
+            label="AR Forcing L=8, context noise t<=100"),
+)
+
+MINI = DemoProfile(
+    name="mini",
+    description="tiny sizes for the slow-marked end-to-end test (< 3 min on the 2-core VM)",
+    world=WorldSpec(preset="smoke", trajectories=4, frames=40, size=32),
+    tokenizer=TokenizerSpec(image_size=16),
+    model=ModelSpec(name="CDiT-N/4", diffusion_steps=100),
+    train=TrainSpec(batch_size=4, goals_per_obs=2, min_goal=-8, max_goal=8, pretrain_steps=12, fork_steps=6,
+                    warmup_steps=2, checkpoint_every=6, ema_decay=0.9, num_threads=1),
+    arms=(ArmSpec("parallel", "parallel", label="continued parallel"),
+          ArmSpec("ar_L2", "ar_forcing", len_traj_pred=2, label="AR Forcing L=2")),
+    eval=EvalSpec(horizons_s=(1, 2), samples=3, batch_size=4, steps=3, n_boot=200, video_samples=1,
+                  plan_horizons_s=(2,), plan_samples=2, plan_candidates=4, plan_elites=2, plan_steps=2,
+                  closed_loop_episodes=1, closed_loop_execute=8, closed_loop_budget_factor=1.0),
+    budget_s={"world": 10, "tokenizer": 1, "latents": 5, "pretrain": 15, "arms": 20, "eval": 60, "report": 15},
+)
+
+QUICK = DemoProfile(
+    name="quick",
+    description="the README default: the whole pipeline and the trend in <= 15 min on 2 CPU cores, one seed",
+    world=WorldSpec(preset="quick", trajectories=40, frames=100, size=48),
+    tokenizer=TokenizerSpec(image_size=32),
+    model=ModelSpec(name="CDiT-T/4"),
+    train=TrainSpec(pretrain_steps=500, fork_steps=160),
+    arms=CORE_ARMS,
+    eval=EvalSpec(samples=6, batch_size=6),
+    budget_s={"world": 120, "tokenizer": 1, "latents": 30, "pretrain": 330, "arms": 220, "eval": 150, "report": 20},
+)
+
+FULL = DemoProfile(
+    name="full",
+    description="the run whose statistics count: 3 seeds, the len_traj_pred ablation, scratch and the levers (<= 2 h)",
+    world=WorldSpec(preset="quick", trajectories=80, frames=100, size=48),
+    tokenizer=TokenizerSpec(image_size=32),
+    model=ModelSpec(name="CDiT-T/4"),
+    train=TrainSpec(pretrain_steps=1200, fork_steps=400),
+    arms=CORE_ARMS + FULL_EXTRA_ARMS,
+    eval=EvalSpec(samples=16, batch_size=8, plan_horizons_s=(2, 4, 8), plan_samples=6, closed_loop_goals_s=(2, 4),
+                  closed_loop_episodes=4, eval_fork_point=True),
+    seeds=3,
+    extra_seeds=1,
+    budget_s={"world": 240, "tokenizer": 1, "latents": 60, "pretrain": 2400, "arms": 2700, "eval": 1500, "report": 60},
+)
+
+PROFILES: dict[str, DemoProfile] = {p.name: p for p in (MINI, QUICK, FULL)}
+STAGE_GROUPS = ("world", "tokenizer", "latents", "pretrain", "arms", "eval", "report")
+
+
+# ------------------------------------------------------------------------------- overrides
+def _coerce(value, tp, key: str):
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+        if value is None and type(None) in args:
+            return None
+        (tp,) = [a for a in args if a is not type(None)]
+        origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ValueError(f"profile override {key}={value!r}: expected a list")
+        return tuple(_coerce(v, args[0], key) for v in value)
+    if tp is float and isinstance(value, (int, float, str)) and not isinstance(value, bool):
+        return float(value)
+    if tp is int and isinstance(value, int) and not isinstance(value, bool):
+        return value
+    if tp is bool and isinstance(value, bool):
+        return value
+    if tp is str and isinstance(value, str):
+        return value
+    raise ValueError(f"profile override {key}={value!r}: expected {getattr(tp, '__name__', tp)}")
+
+
+def apply_override(profile: DemoProfile, text: str) -> DemoProfile:
+    """`section.field=value` (value parsed as YAML) on a frozen profile; arms: `arms.NAME.field=v`."""
+    if "=" not in text:
+        raise ValueError(f"profile override {text!r}: expected section.field=value")
+    key, raw = text.split("=", 1)
+    value = yaml.safe_load(raw) if raw.strip() else ""
+    parts = key.strip().split(".")
+    if parts[0] == "arms" and len(parts) == 3:
+        arm = profile.arm(parts[1])
+        new = _replace_field(arm, parts[2], value, key)
+        return replace(profile, arms=tuple(new if a.name == arm.name else a for a in profile.arms))
+    if len(parts) == 1:
+        if parts[0] in ("name", "description", "arms", "budget_s"):
+            raise ValueError(f"profile override {text!r}: {parts[0]} cannot be overridden")
+        return _replace_field(profile, parts[0], value, key)
+    if len(parts) == 2:
+        section = getattr(profile, parts[0], None)
+        if not dataclasses.is_dataclass(section):
+            raise ValueError(f"profile override {text!r}: unknown section {parts[0]!r}; valid: "
+                             "world, tokenizer, model, train, eval, arms.NAME")
+        return replace(profile, **{parts[0]: _replace_field(section, parts[1], value, key)})
+    raise ValueError(f"profile override {text!r}: expected section.field=value or arms.NAME.field=value")
+
+
+def _replace_field(obj, name: str, value, key: str):
+    hints = typing.get_type_hints(type(obj))
+    if name not in hints:
+        raise ValueError(f"profile override {key}: unknown field {name!r}; valid: {', '.join(hints)}")
+    return replace(obj, **{name: _coerce(value, hints[name], key)})
+
+
+def get_profile(name: str, overrides: typing.Sequence[str] = (), seeds: int | None = None) -> DemoProfile:
+    if name not in PROFILES:
+        raise ValueError(f"unknown demo profile {name!r}; expected one of {', '.join(PROFILES)}")
+    profile = PROFILES[name]
+    for text in overrides:
+        profile = apply_override(profile, text)
+    if seeds is not None:
+        if seeds < 1:
+            raise ValueError(f"--seeds must be >= 1, got {seeds}")
+        profile = replace(profile, seeds=int(seeds))
+    validate_profile(profile)
+    return profile
+
+
+def validate_profile(p: DemoProfile) -> None:
+    names = [a.name for a in p.arms]
+    if len(set(names)) != len(names):
+        raise ValueError(f"profile {p.name!r}: arm names must be unique, got {names}")
+    if "parallel" not in names or not any(a.objective == "ar_forcing" and a.role == "core" for a in p.arms):
+        raise ValueError(f"profile {p.name!r}: needs a core 'parallel' arm and a core ar_forcing arm")
+    for a in p.arms:
+        if a.objective not in ("parallel", "ar_forcing"):
+            raise ValueError(f"arm {a.name}: objective {a.objective!r}, expected parallel or ar_forcing")
+        if a.init not in ("pretrain", "scratch"):
+            raise ValueError(f"arm {a.name}: init {a.init!r}, expected pretrain or scratch")
+        if a.role not in ("core", "ablation", "lever"):
+            raise ValueError(f"arm {a.name}: role {a.role!r}, expected core, ablation or lever")
+        if a.objective == "ar_forcing" and p.train.frames_per_step % a.len_traj_pred:
+            raise ValueError(
+                f"arm {a.name}: len_traj_pred {a.len_traj_pred} does not divide the {p.train.frames_per_step} "
+                "supervised frames per step (train.batch_size * train.goals_per_obs): compute could not be matched")
+
+
+def ar_batch_size(p: DemoProfile, arm: ArmSpec) -> int:
+    """Windows per AR Forcing step so that windows * L = the parallel arm's frames per step."""
+    return p.train.frames_per_step // arm.len_traj_pred
+
+
+def profile_dict(p: DemoProfile) -> dict:
+    return json.loads(json.dumps(dataclasses.asdict(p)))
+
+
+def section_digest(obj) -> str:
+    """Short hash of a (nested) dataclass or JSON-able value: the fingerprint of a stage's inputs."""
+    data = dataclasses.asdict(obj) if dataclasses.is_dataclass(obj) else obj
+    return hashlib.sha256(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()[:16]

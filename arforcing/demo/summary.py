@@ -1,0 +1,315 @@
+"""summary.json: every arm's numbers with CIs over samples and seeds, and the paired differences.
+
+Inputs are the evaluation JSONs of each (arm, seed) run. The unit of every statistic is one
+evaluation sample (an observation, a planning sample, a closed-loop episode); per-sample values
+come from the JSONs (`per_sample`, `samples`, `episodes`).
+
+CIs over samples and seeds: a two-level percentile bootstrap. Each replicate draws the seeds with
+replacement and, inside every drawn seed, its samples with replacement; the statistic is the
+mean over drawn seeds of the per-seed means (each seed weighs the same). With one seed this is the
+ordinary bootstrap over samples. Training variation between seeds therefore widens the interval
+instead of being hidden in a pooled sample count.
+
+Paired differences (arm - parallel, and model - baseline) pair each sample with the same sample
+of the same seed: all arms of a seed are evaluated on the same observations with the same noise.
+`excludes_zero` and the verdict say whether the 95% interval leaves zero out.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from arforcing.evaluation.stats import Interval, difference_entry
+from arforcing.metrics import METRICS
+
+SCHEMA = "arforcing.demo.summary/1"
+LEVEL = 0.95
+PLAN_HIGHER = {"ate": False, "rpe": False, "pos_err": False, "yaw_err": False}
+CLOSED_HIGHER = {"success": True, "spl": True, "final_dist": False, "final_yaw_err": False, "collisions": False}
+TRAIN_GROUP = "train_envs"  # all training environments pooled
+
+
+@dataclass(frozen=True)
+class EvalRun:
+    arm: str
+    seed: int
+    path: Path
+
+
+# ----------------------------------------------------------------------------- statistics
+def hierarchical_bootstrap(groups: Sequence[np.ndarray], *, seed: int, n_boot: int, level: float = LEVEL) -> list[dict]:
+    """Mean over seeds of per-seed means with a seeds-then-samples bootstrap CI, per column.
+
+    groups: one `(n_s, H)` array per seed (n_s >= 1). Returns H dicts: mean, ci_low, ci_high,
+    n (samples over all seeds), n_seeds.
+    """
+    arrays = [np.asarray(g, dtype=np.float64).reshape(len(g), -1) for g in groups]
+    if not arrays or any(a.shape[0] == 0 for a in arrays):
+        raise ValueError("every seed needs at least one sample")
+    if any(not np.isfinite(a).all() for a in arrays):
+        raise ValueError("values contain NaN or inf; they must be filtered before the bootstrap")
+    h = arrays[0].shape[1]
+    rng = np.random.default_rng(seed)
+    s = len(arrays)
+    # per seed: n_boot x S independent within-seed resamples (a seed drawn twice gets two draws)
+    boot_means = []
+    for a in arrays:
+        idx = rng.integers(0, a.shape[0], size=(n_boot, s, a.shape[0]))
+        boot_means.append(a[idx].mean(axis=2))  # (n_boot, S, H)
+    stacked = np.stack(boot_means, axis=2)  # (n_boot, S draws, S seeds, H)
+    pick = rng.integers(0, s, size=(n_boot, s))
+    chosen = np.take_along_axis(stacked, pick[:, :, None, None], axis=2)[:, :, 0]  # (n_boot, S, H)
+    boot = chosen.mean(axis=1)  # (n_boot, H)
+    point = np.mean([a.mean(axis=0) for a in arrays], axis=0)
+    n_total = int(sum(a.shape[0] for a in arrays))
+    alpha = (1 - level) / 2
+    out = []
+    for j in range(h):
+        if n_total < 2:  # one sample has no spread to resample: no interval, not a zero-width one
+            out.append({"mean": float(point[j]), "ci_low": None, "ci_high": None, "n": n_total, "n_seeds": s})
+            continue
+        lo, hi = np.quantile(boot[:, j], [alpha, 1 - alpha])
+        out.append({"mean": float(point[j]), "ci_low": float(lo), "ci_high": float(hi), "n": n_total, "n_seeds": s})
+    return out
+
+
+def _difference(groups: Sequence[np.ndarray], higher_is_better: bool, *, seed: int, n_boot: int) -> list[dict]:
+    rows = []
+    for r in hierarchical_bootstrap(groups, seed=seed, n_boot=n_boot):
+        if r["ci_low"] is None:
+            rows.append({**r, "excludes_zero": False, "verdict": "too few samples for a CI"})
+            continue
+        entry = difference_entry(Interval(r["mean"], r["ci_low"], r["ci_high"], r["n"]), higher_is_better)
+        rows.append({**entry, "n_seeds": r["n_seeds"]})
+    return rows
+
+
+# ----------------------------------------------------------------------------- loading
+def _load_dir(path: Path) -> dict:
+    out: dict = {"visual": {}, "plan": {}, "closed_loop": {}}
+    for f in sorted(path.glob("*.json")):
+        if ".partial" in f.name:
+            continue
+        data = json.loads(f.read_text())
+        schema = str(data.get("schema", ""))
+        if schema.startswith("arforcing.eval.visual/"):
+            out["visual"][(data["dataset"], data["mode_name"])] = data
+        elif schema.startswith("arforcing.eval.plan/"):
+            out["plan"][data["dataset"]["name"]] = data
+        elif schema.startswith("arforcing.eval.closed_loop/"):
+            out["closed_loop"][data["dataset"]["name"]] = data
+    return out
+
+
+def _unit_values(data: dict, stream: str, metric: str, env: str) -> dict[str, np.ndarray]:
+    block = data.get("per_sample", {})
+    values = block.get(stream, {}).get(metric)
+    if values is None:
+        return {}
+    return {f"{env}|{u}": np.asarray(v, dtype=np.float64) for u, v in zip(block["uids"], values)}
+
+
+def _records(items: Iterable[dict], key_fields: tuple[str, ...], env: str) -> dict[str, dict]:
+    return {f"{env}|" + "|".join(str(r[k]) for k in key_fields): r for r in items}
+
+
+# ----------------------------------------------------------------------------- assembly
+class _Builder:
+    def __init__(self, runs: Sequence[EvalRun], env_groups: dict[str, list[str]], *, reference: str, seed: int,
+                 n_boot: int):
+        self.runs, self.groups, self.reference, self.seed, self.n_boot = runs, env_groups, reference, seed, n_boot
+        self.loaded = {(r.arm, r.seed): _load_dir(r.path) for r in runs}
+        self.arms = list(dict.fromkeys(r.arm for r in runs))
+        self.seeds_of = {a: sorted(r.seed for r in runs if r.arm == a) for a in self.arms}
+        self.absent: dict[str, str] = {}
+
+    # per-seed unit dictionaries for an (arm, env group, mode, stream, metric)
+    def _visual_units(self, arm: str, group: str, mode: str, stream: str, metric: str) -> dict[int, dict]:
+        per_seed = {}
+        for s in self.seeds_of[arm]:
+            units: dict[str, np.ndarray] = {}
+            for env in self.groups[group]:
+                data = self.loaded[(arm, s)]["visual"].get((env, mode))
+                if data is not None:
+                    units.update(_unit_values(data, stream, metric, env))
+            if units:
+                per_seed[s] = units
+        return per_seed
+
+    def _stat(self, per_seed: dict[int, dict]) -> list[dict] | None:
+        groups = []
+        for units in per_seed.values():
+            arr = np.stack(list(units.values()))
+            arr = arr[np.isfinite(arr).all(axis=1)]
+            if len(arr):
+                groups.append(arr)
+        return hierarchical_bootstrap(groups, seed=self.seed, n_boot=self.n_boot) if groups else None
+
+    def _paired(self, a: dict[int, dict], b: dict[int, dict], higher: bool) -> list[dict] | None:
+        groups = []
+        for s in sorted(set(a) & set(b)):
+            common = [u for u in a[s] if u in b[s]]
+            if not common:
+                continue
+            diff = np.stack([a[s][u] - b[s][u] for u in common])
+            diff = diff[np.isfinite(diff).all(axis=1)]
+            if len(diff):
+                groups.append(diff)
+        return _difference(groups, higher, seed=self.seed, n_boot=self.n_boot) if groups else None
+
+    def visual(self) -> tuple[dict, dict, dict, dict]:
+        results, baselines, diffs, vs_base = {}, {}, {}, {}
+        any_data = next(iter(self.loaded.values()))["visual"]
+        modes = sorted({m for (_, m) in any_data})
+        metrics_info: dict[str, dict] = {}
+        for data in any_data.values():
+            metrics_info.update(data.get("metrics", {}))
+        for name, info in metrics_info.items():
+            if info.get("status") != "ok":
+                self.absent[name] = info.get("reason", "not available")
+        per_sample_metrics = [m for m in metrics_info if m not in self.absent and METRICS[m].per_sample]
+        ref = self.reference
+        for group in self.groups:
+            for mode in modes:
+                horizons = self._horizons(group, mode)
+                if horizons is None:
+                    continue
+                for metric in metrics_info:
+                    if metric in self.absent:
+                        entry = {"status": "absent", "reason": self.absent[metric]}
+                        for arm in self.arms:
+                            results.setdefault(arm, {}).setdefault(group, {}).setdefault(mode, {})[metric] = entry
+                        continue
+                    if metric not in per_sample_metrics:
+                        self._set_statistic(results, group, mode, metric, horizons)
+                        continue
+                    higher = METRICS[metric].higher_is_better
+                    ref_units = self._visual_units(ref, group, mode, "model", metric) if ref in self.arms else {}
+                    for arm in self.arms:
+                        units = self._visual_units(arm, group, mode, "model", metric)
+                        stat = self._stat(units)
+                        if stat is not None:
+                            results.setdefault(arm, {}).setdefault(group, {}).setdefault(mode, {})[metric] = {
+                                "status": "ok", "per_horizon": _with_h(horizons, stat)}
+                        if arm != ref and ref_units:
+                            d = self._paired(units, ref_units, higher)
+                            if d is not None:
+                                diffs.setdefault(f"{arm}-{ref}", {}).setdefault(group, {}).setdefault(mode, {})[metric] = \
+                                    _with_h(horizons, d)
+                        for base in ("copy_last", "mean_frame"):
+                            b_units = self._visual_units(arm, group, mode, base, metric)
+                            d = self._paired(units, b_units, higher) if b_units else None
+                            if d is not None:
+                                vs_base.setdefault(f"{arm}-{base}", {}).setdefault(group, {}).setdefault(mode, {})[
+                                    metric] = _with_h(horizons, d)
+                    first = self.arms[0] if ref not in self.arms else ref
+                    for base in ("copy_last", "mean_frame"):
+                        units = self._visual_units(first, group, mode, base, metric)
+                        # baselines do not depend on the seed: one seed's samples carry them
+                        units = dict(list(units.items())[:1])
+                        stat = self._stat(units)
+                        if stat is not None:
+                            baselines.setdefault(base, {}).setdefault(group, {}).setdefault(mode, {})[metric] = {
+                                "status": "ok", "per_horizon": _with_h(horizons, stat)}
+        return results, baselines, diffs, vs_base
+
+    def _horizons(self, group: str, mode: str) -> list[float] | None:
+        for (arm, s), files in self.loaded.items():
+            for env in self.groups[group]:
+                if (env, mode) in files["visual"]:
+                    return list(files["visual"][(env, mode)]["horizons_s"])
+        return None
+
+    def _set_statistic(self, results: dict, group: str, mode: str, metric: str, horizons: list[float]) -> None:
+        """FID: a statistic of the whole sample set, reported per environment and seed, without a CI."""
+        for arm in self.arms:
+            rows = []
+            for k, h in enumerate(horizons):
+                values = [self.loaded[(arm, s)]["visual"][(env, mode)]["models"]["model"]["results"][metric]
+                          ["per_horizon"][k]["mean"] for s in self.seeds_of[arm] for env in self.groups[group]
+                          if (env, mode) in self.loaded[(arm, s)]["visual"]]
+                values = [v for v in values if v is not None]
+                rows.append({"horizon_s": h, "mean": float(np.mean(values)) if values else None, "ci_low": None,
+                             "ci_high": None, "n_values": len(values),
+                             "note": "set statistic (mean over environments and seeds), no per-sample CI"})
+            results.setdefault(arm, {}).setdefault(group, {}).setdefault(mode, {})[metric] = {
+                "status": "ok", "per_horizon": rows}
+
+    def _trajectory(self, kind: str, key_fields: tuple[str, ...], higher_map: dict[str, bool],
+                    horizon_field: str) -> tuple[dict, dict]:
+        """Planning (kind "plan") or closed loop: per arm / group / horizon seconds / metric."""
+        results, diffs = {}, {}
+        ref = self.reference
+        for group in self.groups:
+            per: dict[str, dict[int, dict[str, dict]]] = {}
+            for arm in self.arms:
+                for s in self.seeds_of[arm]:
+                    recs: dict[str, dict] = {}
+                    for env in self.groups[group]:
+                        data = self.loaded[(arm, s)][kind].get(env)
+                        if data is not None:
+                            items = data["samples"] if kind == "plan" else data["episodes"]
+                            recs.update(_records(items, key_fields, env))
+                    if recs:
+                        per.setdefault(arm, {})[s] = recs
+            for arm, seeds in per.items():
+                first = next(iter(next(iter(seeds.values())).values()))
+                for metric in first["metrics"]:
+                    for frames in sorted({r[horizon_field] for recs in seeds.values() for r in recs.values()}):
+                        sec = f"{frames / 4:g}"
+                        units = {s: {k: np.array([_num(r["metrics"][metric])]) for k, r in recs.items()
+                                     if r[horizon_field] == frames} for s, recs in seeds.items()}
+                        stat = self._stat(units)
+                        if stat is not None:
+                            results.setdefault(arm, {}).setdefault(group, {}).setdefault(sec, {})[metric] = stat[0]
+                        if arm != ref and ref in per:
+                            ref_units = {s: {k: np.array([_num(r["metrics"][metric])]) for k, r in recs.items()
+                                             if r[horizon_field] == frames} for s, recs in per[ref].items()}
+                            d = self._paired(units, ref_units, higher_map.get(metric, False))
+                            if d is not None:
+                                diffs.setdefault(f"{arm}-{ref}", {}).setdefault(group, {}).setdefault(sec, {})[
+                                    metric] = d[0]
+        return results, diffs
+
+
+def _num(v) -> float:
+    return float("nan") if v is None else float(v)
+
+
+def _with_h(horizons: Sequence[float], rows: Sequence[dict]) -> list[dict]:
+    return [{"horizon_s": h, **r} for h, r in zip(horizons, rows)]
+
+
+def build_summary(runs: Sequence[EvalRun], env_groups: dict[str, list[str]], *, reference: str = "parallel",
+                  seed: int = 0, n_boot: int = 2000, extra: dict | None = None) -> dict:
+    """The summary dict (see module docstring); `extra` (profile, arms, timing) is merged in."""
+    if not runs:
+        raise ValueError("no evaluated runs to summarise")
+    b = _Builder(runs, env_groups, reference=reference, seed=seed, n_boot=n_boot)
+    results, baselines, diffs, vs_base = b.visual()
+    plan, plan_diffs = b._trajectory("plan", ("frames", "index"), PLAN_HIGHER, "frames")
+    closed, closed_diffs = b._trajectory("closed_loop", ("goal_frames", "index"), CLOSED_HIGHER, "goal_frames")
+    return {
+        "schema": SCHEMA,
+        **(extra or {}),
+        "statistics": {"level": LEVEL, "n_boot": n_boot, "bootstrap_seed": seed,
+                       "method": "two-level percentile bootstrap: seeds, then samples within each seed; "
+                                 "paired differences pair the same sample of the same seed",
+                       "reference_arm": reference},
+        "environments": env_groups,
+        "seeds": {a: b.seeds_of[a] for a in b.arms},
+        "absent_metrics": b.absent,
+        "visual": results,
+        "baselines": baselines,
+        "differences": diffs,
+        "vs_baselines": vs_base,
+        "planning": plan,
+        "planning_differences": plan_diffs,
+        "closed_loop": closed,
+        "closed_loop_differences": closed_diffs,
+    }

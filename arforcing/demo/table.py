@@ -1,0 +1,105 @@
+"""The terminal summary of a demo run: per environment and mode, every arm, baselines, differences.
+
+Cells are `mean [ci_low, ci_high]`; a paired difference whose 95% CI excludes zero is marked `*`
+with the direction (`+` = the arm is better than the reference by the metric's own sense).
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+from arforcing.metrics import METRICS
+
+TABLE_METRICS = ("psnr", "ssim", "lpips", "dreamsim")
+
+
+def _cell(entry: dict | None, digits: int = 3) -> str:
+    if not entry or entry.get("mean") is None:
+        return "absent"
+    if entry.get("ci_low") is None:
+        return f"{entry['mean']:.{digits}f}"
+    return f"{entry['mean']:.{digits}f} [{entry['ci_low']:.{digits}f},{entry['ci_high']:.{digits}f}]"
+
+
+def _diff_cell(entry: dict | None, digits: int = 3) -> str:
+    if not entry or entry.get("mean") is None:
+        return "absent"
+    mark = ""
+    if entry.get("excludes_zero"):
+        mark = " *+" if entry.get("verdict") == "A better" else " *-"
+    return f"{entry['mean']:+.{digits}f} [{entry['ci_low']:+.{digits}f},{entry['ci_high']:+.{digits}f}]{mark}"
+
+
+def _rows_for(block: dict, group: str, mode: str, metric: str) -> list[dict] | None:
+    entry = block.get(group, {}).get(mode, {}).get(metric)
+    if not entry or entry.get("status") != "ok":
+        return None
+    return entry["per_horizon"]
+
+
+def _format_grid(title: str, horizons: Sequence[float], rows: list[tuple[str, list[str]]]) -> str:
+    header = ["", *[f"{h:g}s" for h in horizons]]
+    table = [header] + [[label, *cells] for label, cells in rows]
+    widths = [max(len(r[i]) for r in table) for i in range(len(header))]
+    lines = [title] + ["  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths)))
+                       for r in table]
+    return "\n".join(lines)
+
+
+def format_summary(summary: dict, metrics: Sequence[str] = TABLE_METRICS, reference: str = "parallel") -> str:
+    """The text tables printed at the end of `arforcing demo`."""
+    out = []
+    absent = summary.get("absent_metrics", {})
+    visual = summary.get("visual", {})
+    groups = list(summary.get("environments", {}))
+    arms = list(visual)
+    for group in groups:
+        modes = sorted({m for arm in arms for m in visual[arm].get(group, {})})
+        for mode in modes:
+            for metric in metrics:
+                if metric in absent or metric not in METRICS:
+                    continue
+                rows: list[tuple[str, list[str]]] = []
+                horizons = None
+                for base, block in summary.get("baselines", {}).items():
+                    r = _rows_for(block, group, mode, metric)
+                    if r:
+                        horizons = [x["horizon_s"] for x in r]
+                        rows.append((f"[{base}]", [_cell(x) for x in r]))
+                for arm in arms:
+                    r = _rows_for(visual[arm], group, mode, metric)
+                    if r:
+                        horizons = [x["horizon_s"] for x in r]
+                        rows.append((arm, [_cell(x) for x in r]))
+                for key, block in summary.get("differences", {}).items():
+                    r = block.get(group, {}).get(mode, {}).get(metric)
+                    if r:
+                        rows.append((key.replace("-", " - "), [_diff_cell(x) for x in r]))
+                if horizons is None:
+                    continue
+                better = "higher" if METRICS[metric].higher_is_better else "lower"
+                out.append(_format_grid(f"{group} / {mode} / {metric} ({better} is better)", horizons, rows))
+    if absent:
+        out.append("absent metrics (weights not available offline, reported as absent, never as 0): "
+                   + "; ".join(f"{k}: {v}" for k, v in absent.items()))
+    for kind in ("planning", "closed_loop"):
+        block, diffs = summary.get(kind, {}), summary.get(f"{kind}_differences", {})
+        lines = []
+        for arm, per_group in block.items():
+            for group, per_h in per_group.items():
+                for sec, per_metric in per_h.items():
+                    cells = ", ".join(f"{m} {_cell(v)}" for m, v in per_metric.items())
+                    lines.append(f"  {arm:16s} {group:16s} {sec:>4s}s  {cells}")
+        for key, per_group in diffs.items():
+            for group, per_h in per_group.items():
+                for sec, per_metric in per_h.items():
+                    cells = ", ".join(f"{m} {_diff_cell(v)}" for m, v in per_metric.items())
+                    lines.append(f"  {key:16s} {group:16s} {sec:>4s}s  {cells}")
+        if lines:
+            out.append(f"{kind.replace('_', '-')}:\n" + "\n".join(lines))
+    timing = summary.get("timing", {})
+    if timing:
+        parts = [f"{g} {v['elapsed_s']:.0f}/{v['budget_s']:.0f}s" for g, v in timing.get("groups", {}).items()]
+        out.append(f"time per stage group (measured/budget): {', '.join(parts)}; total "
+                   f"{timing.get('total_elapsed_s', 0):.0f}s of {timing.get('total_budget_s', 0):.0f}s budget")
+    return "\n\n".join(out)
