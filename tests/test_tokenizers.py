@@ -198,3 +198,38 @@ def test_learned_vae_missing_directory_message(tmp_path):
         get_tokenizer("learned-vae", path=tmp_path / "nope")
     with pytest.raises(ValueError, match="needs path=DIR"):
         get_tokenizer("learned-vae")
+
+
+# --------------------------------------------------------------------------- CLI
+def test_cli_train_then_encode_a_latent_cache(tmp_path, capsys):
+    import numpy as np
+
+    from arforcing.cli import main
+    from arforcing.data.format import write_trajectory
+    from arforcing.data.latent_cache import LatentCache
+
+    root = tmp_path / "root"
+    for k in range(4):
+        frames = _smooth_frames(12, 24, seed=k).permute(0, 2, 3, 1).numpy()  # (T, 24, 24, 3) uint8
+        frames = np.concatenate([frames, frames[:, :, :8]], axis=2)  # 24 x 32: 4:3 like the datasets
+        pos = np.cumsum(np.ones((12, 2)) * 0.1, axis=0)
+        write_trajectory(root / "toy" / f"t{k}", frames, pos, np.zeros(12))
+    out = tmp_path / "vae"
+    args = ["tokenizer", "train", "--data", str(root), "--datasets", "toy", "--out", str(out), "--size", "16",
+            "--steps", "3", "--batch-size", "4", "--channels", "8,16", "--norm-groups", "4"]
+    assert main(args) == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert report["steps"] == 3 and report["heldout"]["n_frames"] == 12  # 1 of 4 trajectories held out
+    assert main(args) == 2  # refuses to overwrite without --force
+    assert "already holds a learned VAE" in capsys.readouterr().err
+
+    cache_dir = tmp_path / "cache"
+    assert main(["tokenizer", "encode", str(root), "--dataset", "toy", "--tokenizer", "learned-vae",
+                 "--path", str(out), "--size", "16", "--out", str(cache_dir), "--batch-size", "5"]) == 0
+    tok = get_tokenizer("learned-vae", path=out)
+    cache = LatentCache.open(cache_dir, tokenizer=tok, image_size=16)
+    assert cache.latent_shape == (4, 8, 8) and cache.meta["n_frames"] == 48
+    from arforcing.data.images import load_frames
+
+    direct = tok.encode(load_frames([root / "toy" / "t2" / f"{i}.jpg" for i in range(12)], 16))
+    assert torch.allclose(cache.frames("t2", range(12)), direct, atol=2e-3 * direct.abs().max().item() + 1e-3)
