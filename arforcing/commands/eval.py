@@ -14,9 +14,9 @@ import importlib.util
 import json
 import shlex
 
-# Modules of other components that may add `eval` subcommands through a `register_*` function.
-_EXTENSIONS = (("arforcing.evaluation.planning", "register_plan"),
-               ("arforcing.evaluation.closed_loop", "register_closed_loop"))
+# Modules of other components that add `eval` subcommands through a `register_*` function
+# (planning's adds `eval plan` and `eval closed-loop`).
+_EXTENSIONS = (("arforcing.evaluation.planning", "register_plan"),)
 
 
 def _floats(text: str) -> tuple[float, ...]:
