@@ -222,3 +222,121 @@ def test_environment_roles():
     tex = {get_env(n).texture_set for n in TRAIN_ENVS}
     assert get_env("world_heldout").texture_set not in tex  # an unseen look
     assert len({get_env(n).spacing for n in ENVIRONMENTS}) == len(ENVIRONMENTS)
+
+
+# --------------------------------------------------------------------------------- generation
+
+
+def _hashes(root):
+    import hashlib
+
+    return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def smoke_root(tmp_path_factory):
+    from arforcing.cli import main
+
+    root = tmp_path_factory.mktemp("world_smoke")
+    assert main(["world", "generate", "--out", str(root), "--preset", "smoke", "--no-progress"]) == 0
+    return root
+
+
+def test_smoke_passes_the_data_checker(smoke_root, capsys):
+    from arforcing.cli import main
+    from arforcing.world.presets import PRESETS
+
+    for env in PRESETS["smoke"].envs:
+        assert main(["data", "check", str(smoke_root), "--dataset", env, "--horizon", "16"]) == 0, env
+    out = capsys.readouterr().out
+    assert out.count("OK") >= 2 and "FAILED" not in out
+
+
+def test_smoke_layout_splits_indices_and_registry(smoke_root):
+    import json
+
+    from arforcing.data.format import DatasetPaths, load_trajectory, read_eval_index, read_split
+    from arforcing.data.registry import get_dataset
+    from arforcing.world.presets import PRESETS
+
+    p = PRESETS["smoke"]
+    manifest = json.loads((smoke_root / "world" / "manifest.json").read_text())
+    assert manifest["size"] == [p.size, round(p.size * 4 / 3)]
+    for name in p.envs:
+        env, paths = get_env(name), DatasetPaths(smoke_root, name)
+        assert get_dataset(name, smoke_root).metric_waypoint_spacing == env.spacing
+        train, test = read_split(paths.split_file("train")), read_split(paths.split_file("test"))
+        if env.heldout:
+            assert train == [] and len(test) == p.heldout_trajectories  # never trained on
+        else:
+            assert len(train) + len(test) == p.trajectories and train and test and not set(train) & set(test)
+        for traj in train + test:
+            t = load_trajectory(paths.traj_dir(traj))
+            assert t.n_frames == p.frames and t.position.dtype == np.float64
+        from PIL import Image
+
+        with Image.open(paths.traj_dir(test[0]) / "0.jpg") as im:
+            assert im.size == (round(p.size * 4 / 3), p.size)
+        for kind in ("time", "rollout", "navigation_eval"):
+            entries = read_eval_index(paths.eval_index("test", kind))
+            assert entries and {e.traj_name for e in entries} <= set(test)
+            horizon = p.nav_horizon if kind == "navigation_eval" else p.eval_horizon
+            for e in entries:
+                assert 3 <= e.curr_time and e.curr_time + horizon <= p.frames - 1
+                if kind == "navigation_eval":
+                    assert e.min_goal == e.max_goal == horizon
+                else:
+                    assert e.min_goal == max(-64, -e.curr_time) and e.max_goal == min(64, p.frames - 1 - e.curr_time)
+        # The saved map is the one the frames were rendered in.
+        k = manifest["envs"][name]["layout_of"][test[0]]
+        w = World.from_root(smoke_root, name, layout_index=k)
+        t = load_trajectory(paths.traj_dir(test[0]))
+        with Image.open(t.frame_path(5)) as im:
+            jpeg = np.asarray(im.convert("RGB")).astype(int)
+        assert np.abs(w.render([*t.position[5], t.yaw[5]]).astype(int) - jpeg).mean() < 4  # JPEG q95 noise only
+
+
+def test_generation_is_deterministic(smoke_root, tmp_path):
+    from arforcing.world.generate import GenerateConfig, generate
+
+    generate(GenerateConfig(out=tmp_path / "again", preset="smoke", progress=False))
+    generate(GenerateConfig(out=tmp_path / "seed1", preset="smoke", envs=("world_office",), seed=1, progress=False))
+    a, b = _hashes(smoke_root), _hashes(tmp_path / "again")
+    assert a == b and len(a) > 400
+    c = _hashes(tmp_path / "seed1")
+    assert c["world_office/office_0000/traj_data.pkl"] != a["world_office/office_0000/traj_data.pkl"]
+
+
+def test_generate_refuses_to_clobber_and_validates(smoke_root, tmp_path):
+    from arforcing.world.generate import GenerateConfig, generate
+
+    with pytest.raises(FileExistsError, match="overwrite"):
+        generate(GenerateConfig(out=smoke_root, preset="smoke", progress=False))
+    with pytest.raises(ValueError, match="frames"):
+        GenerateConfig(out=tmp_path, preset="smoke", frames=10)
+    with pytest.raises(ValueError, match="environment"):
+        GenerateConfig(out=tmp_path, preset="smoke", envs=("world_mars",))
+    with pytest.raises(ValueError, match="step_scale"):
+        GenerateConfig(out=tmp_path, preset="smoke", step_scale=10.0)
+    # The learnability knobs: longer steps change the registered spacing; the simulator follows.
+    m = generate(GenerateConfig(out=tmp_path, preset="smoke", envs=("world_garden",), trajectories=2, frames=24,
+                                size=24, step_scale=1.5, turn_scale=0.5, texture_detail=2, progress=False))
+    e = m["envs"]["world_garden"]
+    assert e["trajectories"] == 2 and m["size"] == [24, 32]
+    assert e["metric_waypoint_spacing"] == pytest.approx(0.42) and 0.7 * 0.42 < e["mean_step"] < 1.1 * 0.42
+    w = World.from_root(tmp_path, "world_garden")
+    assert w.spacing == pytest.approx(0.42) and w.env.motion.max_turn == pytest.approx(0.11)
+    assert w.render([*w.planner.points[0], 0.0]).shape == (24, 32, 3)
+
+
+def test_world_show_writes_a_png(smoke_root, tmp_path):
+    from PIL import Image
+
+    from arforcing.cli import main
+
+    out = tmp_path / "sheet.png"
+    assert main(["world", "show", str(smoke_root), "--dataset", "world_office", "--traj", "1", "--out", str(out)]) == 0
+    with Image.open(out) as im:
+        assert im.format == "PNG" and im.size[0] > 600 and im.size[1] > 300
+    assert main(["world", "show", str(smoke_root), "--dataset", "world_office", "--traj", "99"]) == 2

@@ -30,6 +30,11 @@ def register(subparsers) -> None:
     gen.add_argument("--seed", type=int, default=0, help="world seed: same seed, same bytes (default 0)")
     gen.add_argument("--fov", type=float, default=90.0, help="horizontal field of view in degrees (default 90)")
     gen.add_argument("--quality", type=int, default=95, help="JPEG quality (default 95)")
+    gen.add_argument("--step-scale", type=float, default=1.0,
+                     help="multiply every environment's step length (and registered spacing) by this")
+    gen.add_argument("--turn-scale", type=float, default=1.0, help="multiply turn rates and turn noise by this")
+    gen.add_argument("--texture-detail", type=int, default=1, choices=(1, 2, 3, 4),
+                     help="texture pattern frequency (1 = coarse, for 32-64 px models)")
     gen.add_argument("--overwrite", action="store_true", help="replace existing datasets of the same names")
     gen.add_argument("--no-progress", action="store_true", help="no progress bar")
     gen.set_defaults(func=_generate)
@@ -49,7 +54,8 @@ def _generate(args: argparse.Namespace) -> int:
     cfg = GenerateConfig(
         out=args.out, preset=args.preset, envs=tuple(args.envs) if args.envs else None,
         trajectories=args.trajectories, frames=args.frames, size=args.size, seed=args.seed,
-        fov_deg=args.fov, quality=args.quality, overwrite=args.overwrite, progress=not args.no_progress,
+        fov_deg=args.fov, quality=args.quality, step_scale=args.step_scale, turn_scale=args.turn_scale,
+        texture_detail=args.texture_detail, overwrite=args.overwrite, progress=not args.no_progress,
     )
     m = generate(cfg)
     h, w = m["size"]

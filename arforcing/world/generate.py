@@ -59,6 +59,11 @@ class GenerateConfig:
     fov_deg: float = 90.0
     supersample: int = 2
     quality: int = 95
+    # World knobs for learnability experiments (issue 8): step length (and so the registered
+    # spacing), turn rates, and the frequency of the texture patterns.
+    step_scale: float = 1.0
+    turn_scale: float = 1.0
+    texture_detail: int = 1
     overwrite: bool = False
     progress: bool = True
     resolved: Preset = field(init=False)
@@ -83,6 +88,9 @@ class GenerateConfig:
             raise ValueError(f"--frames {p.frames} is too short: eval indices need >= {need} frames per trajectory")
         if not 1 <= self.quality <= 100:
             raise ValueError(f"JPEG quality must be in 1..100, got {self.quality}")
+        if self.texture_detail not in (1, 2, 3, 4):
+            raise ValueError(f"texture_detail must be 1..4, got {self.texture_detail}")
+        get_env(p.envs[0]).scaled(self.step_scale, self.turn_scale)  # validates the scales
 
 
 def eval_entries(name: str, n_frames: int, horizon: int, stride: int, *, fixed_goal: bool = False) -> list[tuple]:
@@ -121,14 +129,15 @@ def generate(cfg: GenerateConfig) -> dict:
     manifest = {
         "generator": "arforcing.world", "format_version": 1, "preset": p.name, "seed": cfg.seed,
         "size": [height, width], "fov_deg": cfg.fov_deg, "supersample": cfg.supersample,
-        "jpeg_quality": cfg.quality, "frames": p.frames, "context_size": CONTEXT,
+        "jpeg_quality": cfg.quality, "step_scale": cfg.step_scale, "turn_scale": cfg.turn_scale,
+        "texture_detail": cfg.texture_detail, "frames": p.frames, "context_size": CONTEXT,
         "eval_horizon": p.eval_horizon, "nav_horizon": p.nav_horizon, "envs": {},
     }
     started, total_frames = time.perf_counter(), 0
     bar = tqdm(total=sum(counts.values()), desc="world generate", unit="traj", disable=not cfg.progress)
     for name in p.envs:
-        env, paths = get_env(name), all_paths[name]
-        textures = build_textures(env, cfg.seed, height)
+        env, paths = get_env(name).scaled(cfg.step_scale, cfg.turn_scale), all_paths[name]
+        textures = build_textures(env, cfg.seed, height, cfg.texture_detail)
         layouts = [build_layout(env, cfg.seed, k, textures) for k in range(env.n_layouts)]
         planners = [RoutePlanner(lay, env.motion.radius) for lay in layouts]
         renderers = [make_renderer(env, lay, textures, p.size, cfg.fov_deg, cfg.supersample) for lay in layouts]
@@ -160,7 +169,8 @@ def generate(cfg: GenerateConfig) -> dict:
         }
         for kind, entries in index.items():
             write_eval_index(paths.eval_index("test", kind), entries)
-        register_dataset(DatasetSpec(name, env.spacing, description=f"embedded world: {env.description}"), root=root)
+        register_dataset(DatasetSpec(name, env.spacing, description=f"embedded world: {env.description}"), root=root,
+                         overwrite=cfg.overwrite)
         step = np.concatenate(steps)
         manifest["envs"][name] = {
             "role": "heldout" if env.heldout else "train",

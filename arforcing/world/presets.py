@@ -34,7 +34,7 @@ class MotionConfig:
     goal_range: tuple[float, float] = (6.0, 16.0)  # geodesic distance of the next goal
 
     def __post_init__(self) -> None:
-        if not (0 < self.step <= 1.0 and 0 < self.max_turn <= 0.6 and 0 < self.radius < 0.5):
+        if not (0 < self.step <= 1.5 and 0 < self.max_turn <= 0.8 and 0 < self.radius < 0.5):
             raise ValueError(f"implausible MotionConfig {self}")
 
 
@@ -57,6 +57,18 @@ class EnvSpec:
     def spacing(self) -> float:
         """The dataset's metric_waypoint_spacing: the nominal step length."""
         return self.motion.step
+
+    def scaled(self, step_scale: float = 1.0, turn_scale: float = 1.0) -> "EnvSpec":
+        """This environment with longer/shorter steps and faster/slower turns (world knobs for
+        learnability experiments; the spacing scales with the step)."""
+        if step_scale == 1.0 and turn_scale == 1.0:
+            return self
+        if not (0.2 <= step_scale <= 4.0 and 0.2 <= turn_scale <= 3.0):
+            raise ValueError(f"step_scale must be in [0.2, 4] and turn_scale in [0.2, 3], got {step_scale}, {turn_scale}")
+        m = self.motion
+        motion = replace(m, step=round(m.step * step_scale, 6), max_turn=m.max_turn * turn_scale,
+                         turn_accel=m.turn_accel * turn_scale, turn_noise=m.turn_noise * turn_scale)
+        return replace(self, motion=motion)
 
 
 ENVIRONMENTS: dict[str, EnvSpec] = {

@@ -48,9 +48,10 @@ def texture_size_for(height: int) -> int:
     return 32 if height <= 64 else 64
 
 
-def build_textures(env: EnvSpec, seed: int, height: int) -> TextureSet:
-    return build_texture_set(env.texture_set, seed=(int(seed), env_key(env)),
-                             size=texture_size_for(height), n_landmarks=env.layout.n_landmarks)
+def build_textures(env: EnvSpec, seed: int, height: int, detail: int = 1) -> TextureSet:
+    """The environment's texture set for this world seed; `detail` multiplies pattern frequency."""
+    return build_texture_set(env.texture_set, seed=(int(seed), env_key(env)), size=texture_size_for(height),
+                             detail=detail, n_landmarks=env.layout.n_landmarks)
 
 
 def build_layout(env: EnvSpec, seed: int, index: int, textures: TextureSet) -> Layout:
@@ -91,11 +92,11 @@ class World:
     """One environment map with a camera and a robot. See the module docstring."""
 
     def __init__(self, env: str | EnvSpec = "world_office", *, seed: int = 0, layout_index: int = 0,
-                 size: int = 48, fov_deg: float = 90.0, supersample: int = 2,
+                 size: int = 48, fov_deg: float = 90.0, supersample: int = 2, texture_detail: int = 1,
                  spec: DatasetSpec | None = None, layout: Layout | None = None) -> None:
         self.env = get_env(env) if isinstance(env, str) else env
         self.seed = int(seed)
-        self.textures = build_textures(self.env, seed, size)
+        self.textures = build_textures(self.env, seed, size, texture_detail)
         self.layout = layout if layout is not None else build_layout(self.env, seed, layout_index, self.textures)
         self.renderer = make_renderer(self.env, self.layout, self.textures, size, fov_deg, supersample)
         self.spec = spec or DatasetSpec(self.env.name, self.env.spacing)
@@ -114,10 +115,11 @@ class World:
         if dataset not in manifest["envs"]:
             raise ValueError(f"{root}/world/manifest.json: no environment {dataset!r}; has {sorted(manifest['envs'])}")
         grid = np.load(root / "world" / dataset / f"layout_{layout_index}.npy", allow_pickle=False)
-        env = get_env(dataset)
+        env = get_env(dataset).scaled(manifest.get("step_scale", 1.0), manifest.get("turn_scale", 1.0))
         layout = Layout(grid=grid, cell_size=env.layout.cell_size, style=env.layout.style)
         kwargs.setdefault("size", manifest["size"][0])
         kwargs.setdefault("fov_deg", manifest["fov_deg"])
+        kwargs.setdefault("texture_detail", manifest.get("texture_detail", 1))
         return cls(env, seed=manifest["seed"], layout_index=layout_index, spec=get_dataset(dataset, root),
                    layout=layout, **kwargs)
 
