@@ -17,13 +17,15 @@ def _cell(entry: dict | None, digits: int = 3) -> str:
     if not entry or entry.get("mean") is None:
         return "absent"
     if entry.get("ci_low") is None:
-        return f"{entry['mean']:.{digits}f}"
+        return f"{entry['mean']:.{digits}f} (no CI)"
     return f"{entry['mean']:.{digits}f} [{entry['ci_low']:.{digits}f},{entry['ci_high']:.{digits}f}]"
 
 
 def _diff_cell(entry: dict | None, digits: int = 3) -> str:
     if not entry or entry.get("mean") is None:
         return "absent"
+    if entry.get("ci_low") is None:
+        return f"{entry['mean']:+.{digits}f} (no CI)"
     mark = ""
     if entry.get("excludes_zero"):
         mark = " *+" if entry.get("verdict") == "A better" else " *-"

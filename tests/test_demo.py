@@ -1,0 +1,197 @@
+"""`arforcing demo`: summary statistics on synthetic evaluation JSONs, profiles, stage markers, and a
+slow end-to-end run of the `mini` profile (with a resume that must skip every stage)."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from arforcing.demo.profiles import apply_override, get_profile, validate_profile
+from arforcing.demo.stages import StagePlan, StageRunner
+from arforcing.demo.summary import EvalRun, build_summary, hierarchical_bootstrap
+from arforcing.demo.table import format_summary
+
+H = [1.0, 2.0]
+
+
+def _visual(dataset: str, model: np.ndarray, copy_last: np.ndarray, *, mode: str = "time") -> dict:
+    uids = [f"{dataset}_t{i}:3:{i}" for i in range(len(model))]
+    return {
+        "schema": "arforcing.eval.visual/1", "dataset": dataset, "mode_name": mode, "horizons_s": H,
+        "metrics": {"psnr": {"status": "ok"}, "lpips": {"status": "skipped", "reason": "no AlexNet weights"}},
+        "per_sample": {"uids": uids, "model": {"psnr": model.tolist()}, "copy_last": {"psnr": copy_last.tolist()}},
+    }
+
+
+def _write_run(path: Path, model: np.ndarray, copy_last: np.ndarray, ate: list[float], success: list[float]) -> None:
+    path.mkdir(parents=True)
+    (path / "visual_world_a_time.json").write_text(json.dumps(_visual("world_a", model, copy_last)))
+    plan = {"schema": "arforcing.eval.plan/1", "dataset": {"name": "world_a"},
+            "samples": [{"index": i, "frames": 8, "metrics": {"ate": v}} for i, v in enumerate(ate)]}
+    (path / "plan_world_a.json").write_text(json.dumps(plan))
+    closed = {"schema": "arforcing.eval.closed_loop/1", "dataset": {"name": "world_a"},
+              "episodes": [{"index": i, "goal_frames": 8, "metrics": {"success": v}} for i, v in enumerate(success)]}
+    (path / "closed_loop_world_a.json").write_text(json.dumps(closed))
+    # a partial file must be ignored
+    (path / "plan_world_a.partial.json").write_text("{not json")
+
+
+def test_summary_on_synthetic_runs(tmp_path):
+    rng = np.random.default_rng(0)
+    n = 40
+    base = rng.normal(20.0, 2.0, size=(n, 2))
+    copy = base - 3.0  # the model beats copy_last by 3 dB on every sample
+    _write_run(tmp_path / "parallel_s0", base, copy, [1.0] * n, [0.0] * n)
+    ar = base + np.array([0.0, 1.5]) + rng.normal(0, 0.1, size=(n, 2))  # no gain at 1 s, +1.5 dB at 2 s
+    _write_run(tmp_path / "ar_s0", ar, copy, [0.5] * n, [1.0] * n)
+    runs = [EvalRun("parallel", 0, tmp_path / "parallel_s0"), EvalRun("ar", 0, tmp_path / "ar_s0")]
+    s = build_summary(runs, {"world_a": ["world_a"]}, n_boot=500, extra={"profile": {"name": "synthetic"}})
+
+    assert s["profile"] == {"name": "synthetic"}
+    rows = s["visual"]["parallel"]["world_a"]["time"]["psnr"]["per_horizon"]
+    for h, r in enumerate(rows):
+        assert r["mean"] == pytest.approx(base[:, h].mean())
+        assert r["ci_low"] < r["mean"] < r["ci_high"] and r["n"] == n and r["n_seeds"] == 1
+    # a metric without weights is absent (with its reason), never a number
+    assert s["absent_metrics"] == {"lpips": "no AlexNet weights"}
+    assert s["visual"]["ar"]["world_a"]["time"]["lpips"] == {"status": "absent", "reason": "no AlexNet weights"}
+    # paired difference AR - parallel: ~0 at 1 s (CI contains 0 is not guaranteed, but it is tiny), +1.5 at 2 s
+    d = s["differences"]["ar-parallel"]["world_a"]["time"]["psnr"]
+    assert d[0]["mean"] == pytest.approx((ar - base)[:, 0].mean())
+    assert abs(d[0]["mean"]) < 0.1
+    assert d[1]["mean"] == pytest.approx((ar - base)[:, 1].mean())
+    assert d[1]["excludes_zero"] and d[1]["verdict"] == "A better" and d[1]["ci_low"] > 1.0
+    # baselines: present, from the same samples; model - copy_last = +3 exactly
+    cl = s["baselines"]["copy_last"]["world_a"]["time"]["psnr"]["per_horizon"]
+    assert cl[0]["mean"] == pytest.approx(copy[:, 0].mean())
+    vs = s["vs_baselines"]["parallel-copy_last"]["world_a"]["time"]["psnr"]
+    assert vs[0]["mean"] == pytest.approx(3.0) and vs[0]["excludes_zero"]
+    # planning (lower is better) and closed loop (higher is better), paired by sample
+    assert s["planning"]["ar"]["world_a"]["2"]["ate"]["mean"] == pytest.approx(0.5)
+    pd = s["planning_differences"]["ar-parallel"]["world_a"]["2"]["ate"]
+    assert pd["mean"] == pytest.approx(-0.5) and pd["verdict"] == "A better"
+    cd = s["closed_loop_differences"]["ar-parallel"]["world_a"]["2"]["success"]
+    assert cd["mean"] == pytest.approx(1.0) and cd["verdict"] == "A better"
+    text = format_summary(s)
+    assert "ar - parallel" in text and "[copy_last]" in text and "lpips" in text
+
+
+def test_hierarchical_bootstrap_counts_seed_variation():
+    rng = np.random.default_rng(1)
+    # three seeds whose means differ a lot, small noise inside each seed
+    groups = [rng.normal(mu, 0.1, size=(30, 1)) for mu in (0.0, 1.0, 2.0)]
+    two_level = hierarchical_bootstrap(groups, seed=0, n_boot=1000)[0]
+    pooled = hierarchical_bootstrap([np.concatenate(groups)], seed=0, n_boot=1000)[0]
+    assert two_level["mean"] == pytest.approx(np.mean([g.mean() for g in groups]))
+    assert two_level["n_seeds"] == 3 and two_level["n"] == 90
+    # resampling seeds exposes the seed-to-seed spread the pooled bootstrap hides
+    assert (two_level["ci_high"] - two_level["ci_low"]) > 3 * (pooled["ci_high"] - pooled["ci_low"])
+    # unequal sample counts: each seed weighs the same
+    uneven = hierarchical_bootstrap([np.zeros((2, 1)), np.ones((50, 1))], seed=0, n_boot=200)[0]
+    assert uneven["mean"] == pytest.approx(0.5)
+    # a single sample has no interval
+    single = hierarchical_bootstrap([np.array([[3.0]])], seed=0, n_boot=100)[0]
+    assert single["mean"] == 3.0 and single["ci_low"] is None and single["ci_high"] is None
+    with pytest.raises(ValueError, match="NaN"):
+        hierarchical_bootstrap([np.array([[math.nan], [1.0]])], seed=0, n_boot=10)
+
+
+def test_profile_overrides_and_validation():
+    p = get_profile("quick", ["train.lr=3e-4", "arms.ar_L8.len_traj_pred=4", "eval.horizons_s=[1,2]"], seeds=2)
+    assert p.train.lr == 3e-4 and p.arm("ar_L8").len_traj_pred == 4 and p.eval.horizons_s == (1.0, 2.0)
+    assert p.seeds == 2
+    with pytest.raises(ValueError, match="unknown field 'lrr'"):
+        get_profile("quick", ["train.lrr=1"])
+    with pytest.raises(ValueError, match="no arm"):
+        get_profile("quick", ["arms.nope.len_traj_pred=4"])
+    with pytest.raises(ValueError, match="does not divide"):
+        validate_profile(apply_override(get_profile("quick"), "arms.ar_L8.len_traj_pred=7"))
+    with pytest.raises(ValueError, match="unknown demo profile"):
+        get_profile("huge")
+    full = get_profile("full")
+    assert {a.name for a in full.arms_for_seed(0)} > {a.name for a in full.arms_for_seed(1)} == {"parallel", "ar_L8"}
+
+
+def test_stage_markers_skip_and_invalidate(tmp_path):
+    calls = []
+
+    def work():
+        calls.append(1)
+        out = tmp_path / "a.txt"
+        out.write_text("x")
+        return {"value": len(calls)}, [out]
+
+    plans = [StagePlan("a", "g", 1.0)]
+    assert StageRunner(tmp_path, plans, log=lambda m: None).run("a", {"k": 1}, work) == {"value": 1}
+    assert StageRunner(tmp_path, plans, log=lambda m: None).run("a", {"k": 1}, work) == {"value": 1}
+    assert len(calls) == 1  # skipped: same inputs, output present
+    StageRunner(tmp_path, plans, log=lambda m: None).run("a", {"k": 2}, work)
+    assert len(calls) == 2  # inputs changed
+    (tmp_path / "a.txt").unlink()
+    runner = StageRunner(tmp_path, plans, log=lambda m: None)
+    runner.run("a", {"k": 2}, work)
+    assert len(calls) == 3  # output gone
+    assert runner.timing()["stages"]["a"]["status"] == "ran"
+
+
+@pytest.mark.slow
+def test_mini_demo_end_to_end_and_resume(tmp_path, capsys):
+    from arforcing.cli import main
+
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--profile", "mini", "--no-progress"]) == 0
+    first = capsys.readouterr()
+    assert "ar_L2 - parallel" in first.out  # the terminal table
+    s = json.loads((out / "summary.json").read_text())
+    assert (out / "report.html").stat().st_size > 1000
+    assert set(s["visual"]) == {"parallel", "ar_L2"}
+    envs = set(s["environments"])
+    assert envs == {"world_office", "world_heldout"}
+    n_checked = 0
+    for arm, per_env in s["visual"].items():
+        assert set(per_env) == envs
+        for env, per_mode in per_env.items():
+            assert set(per_mode) == {"time", "rollout_4fps"}
+            for mode, per_metric in per_mode.items():
+                assert per_metric["psnr"]["status"] == "ok" and per_metric["ssim"]["status"] == "ok"
+                for metric, entry in per_metric.items():
+                    if entry["status"] == "absent":
+                        assert metric in s["absent_metrics"] and "per_horizon" not in entry
+                        continue
+                    for r in entry["per_horizon"]:
+                        assert math.isfinite(r["mean"])
+                        if metric in ("psnr", "ssim"):
+                            assert r["ci_low"] <= r["mean"] <= r["ci_high"]
+                            n_checked += 1
+    assert n_checked == 2 * 2 * 2 * 2 * 2  # arms x envs x modes x metrics x horizons
+    # baselines: copy_last everywhere, mean_frame only where a training split exists
+    assert set(s["baselines"]["copy_last"]) == envs
+    assert set(s["baselines"]["mean_frame"]) == {"world_office"}
+    diff = s["differences"]["ar_L2-parallel"]["world_heldout"]["rollout_4fps"]["psnr"]
+    assert [r["horizon_s"] for r in diff] == [1.0, 2.0]
+    assert all(isinstance(r["excludes_zero"], bool) and r["ci_low"] <= r["mean"] <= r["ci_high"] for r in diff)
+    assert set(s["planning"]) == {"parallel", "ar_L2"} and set(s["closed_loop"]) == {"parallel", "ar_L2"}
+    # matched compute: equal optimizer steps and supervised frames for the two forked arms
+    runs = {a: s["arms"][a]["runs"]["s0"] for a in ("parallel", "ar_L2")}
+    assert runs["parallel"]["optimizer_steps"] == runs["ar_L2"]["optimizer_steps"] == 6
+    assert runs["parallel"]["supervised_frames"] == runs["ar_L2"]["supervised_frames"]
+    assert s["arms"]["_matched_compute"]["supervised_frames_equal"]
+    timing = s["timing"]["stages"]
+    assert all(v["status"] == "ran" and v["elapsed_s"] >= 0 for v in timing.values())
+    assert {"world", "latents", "train_pretrain_s0", "eval_ar_L2_s0", "report"} <= set(timing)
+
+    # resume: every stage is skipped, nothing is retrained or re-evaluated
+    markers = {p.name: p.read_text() for p in (out / "stages").glob("*.json")}
+    metrics_before = (out / "runs" / "ar_L2_s0" / "metrics.jsonl").read_text()
+    assert main(["demo", "--out", str(out), "--profile", "mini", "--no-progress"]) == 0
+    second = capsys.readouterr()
+    assert second.err.count("skipped") == len(markers) == len(timing)
+    assert {p.name: p.read_text() for p in (out / "stages").glob("*.json")} == markers
+    assert (out / "runs" / "ar_L2_s0" / "metrics.jsonl").read_text() == metrics_before
+    # a different profile in the same directory is refused
+    assert main(["demo", "--out", str(out), "--profile", "mini", "--set", "train.lr=1e-3", "--no-progress"]) == 2
+    assert "different demo profile" in capsys.readouterr().err
