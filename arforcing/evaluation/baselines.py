@@ -82,7 +82,8 @@ def mean_training_frame(
         raise FileNotFoundError(f"{split_file}: {split} split file does not exist (needed for the mean_frame baseline)")
     names = read_split(split_file)
     if not names:
-        raise ValueError(f"{split_file}: the {split} split is empty; the mean_frame baseline needs training frames")
+        raise ValueError(f"{split_file}: the {split} split is empty; the mean_frame baseline needs training frames "
+                         "(evaluate with --baselines copy_last)")
     split_sha = hashlib.sha256(split_file.read_bytes()).hexdigest()
     key = hashlib.sha256(f"{paths.dataset}|{split_sha}|{image_size}|{max_frames}".encode()).hexdigest()[:16]
     cached = Path(cache_dir) / f"mean_frame_{paths.dataset}_{image_size}px_{key}" if cache_dir else None
