@@ -290,3 +290,37 @@ def test_cli_eval_visual_compare_and_report_with_a_real_tiny_checkpoint(dataset,
     bad = [a if a != "psnr,ssim,lpips" else "psnr,foo" for a in common]
     assert main(bad + ["--out", str(tmp_path / "d")]) == 2
     assert "valid metrics" in capsys.readouterr().err
+
+
+def test_conditioning_matches_nwm_reference_vectors(tmp_path, fixtures_dir):
+    """Time-mode actions, NWM-compatible rollout actions and rel_t equal NWM's own (tests/fixtures/nwm_data)."""
+    from safetensors.torch import load_file
+
+    from arforcing.data.format import load_trajectory
+    from arforcing.evaluation.visual_samples import BatchBuilder, Observation, make_plan
+
+    ref = load_file(str(fixtures_dir / "nwm_data" / "data_actions.safetensors"))
+    pos, yaw = ref["traj.position"].numpy(), ref["traj.yaw"].numpy()
+    traj = write_trajectory(tmp_path / "t", np.zeros((len(pos), 12, 16, 3), np.uint8), pos, yaw)
+    trajs = {"t": load_trajectory(traj.dir)}
+    spec = DatasetSpec(name="fixture", metric_waypoint_spacing=0.25)
+    obs = [Observation("t:3:0", "t", 3)]
+    horizons = (1, 2, 4, 8, 16)
+
+    time_batch = BatchBuilder(spec, make_plan("time", horizons, 4), trajs, 8, 4).build(obs)
+    for h, s in enumerate(horizons):
+        np.testing.assert_allclose(time_batch.y[0, h].numpy(), ref[f"eval.time.y_{s}s"][0].numpy(), rtol=1e-6, atol=1e-6)
+        assert time_batch.rel_t[h].item() == pytest.approx(ref[f"eval.time.rel_t_{s}s"].item())
+    assert time_batch.x_cond.shape == (1, 4, 3, 8, 8) and time_batch.targets.shape == (1, 5, 3, 8, 8)
+
+    for fps, n in ((4, 64), (1, 16)):
+        plan = make_plan("rollout", horizons, 4, fps)
+        compat = BatchBuilder(spec, plan, trajs, 8, 4, action_mode="nwm_compat").build(obs)
+        expected = ref[f"eval.rollout_{fps}fps.y_per_step"].numpy()
+        assert compat.y.shape == (1, n, 3)
+        np.testing.assert_allclose(compat.y[0].numpy(), expected, rtol=1e-5, atol=1e-6)
+        assert compat.rel_t.item() == pytest.approx(ref[f"eval.rollout_{fps}fps.rel_t"].item())
+        # the default (training meaning) agrees with NWM on the first step only (see REFERENCE_README 4)
+        train = BatchBuilder(spec, plan, trajs, 8, 4).build(obs)
+        np.testing.assert_allclose(train.y[0, 0].numpy(), expected[0], rtol=1e-5, atol=1e-6)
+        assert not np.allclose(train.y[0, 1:].numpy(), expected[1:], atol=1e-3)
