@@ -79,6 +79,7 @@ def test_quantize_round_trip_is_8_bit():
     assert torch.equal(quantize(dequantize(q)), q)
 
 
+@pytest.mark.filterwarnings("ignore:.*(pretrained|weight enum).*:UserWarning")
 def test_suite_lpips_with_random_weight_network_matches_the_module(monkeypatch, tmp_path):
     import lpips
 

@@ -149,7 +149,10 @@ class _Evaluator:
         cfg = asdict(self.cfg)
         for key in ("batch_size", "n_boot", "save_images", "video_samples", "strict_metrics", "weights"):
             cfg.pop(key)
-        return {"config": cfg, "model": self.p.identity(), "uids": [o.uid for o in self.obs],
+        cfg["root"] = str(Path(cfg["root"]).resolve())
+        # the weights hash identifies the model; where its files are spelled does not matter
+        model = {k: v for k, v in self.p.identity().items() if k not in ("label", "checkpoint", "weights_file")}
+        return {"config": cfg, "model": model, "uids": [o.uid for o in self.obs],
                 "metrics": self.suite.describe(), "goals": self.goals}
 
     def _open_work_dir(self) -> None:
