@@ -407,7 +407,7 @@ def save_tiny_checkpoint(path, context_size=4, latent=8):
     return path
 
 
-def test_cli_eval_plan(tmp_path, capsys):
+def test_cli_eval_plan(tmp_path, capsys, monkeypatch):
     from arforcing.cli import main
 
     make_toy_dataset(tmp_path)
@@ -422,6 +422,11 @@ def test_cli_eval_plan(tmp_path, capsys):
     assert "--candidates 4" in doc["command"] and "plan 2s (2 samples)" in capsys.readouterr().out
     assert main(args[:-3] + ["--horizons", "3", "--no-progress"]) == 2
     assert "multiple of the 8-frame decision stride" in capsys.readouterr().err
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "no_weights"))
+    lpips_args = [a if a != "latent" else "lpips" for a in args]
+    assert main(lpips_args) == 2
+    err = capsys.readouterr().err
+    assert "alexnet-owt-7be5be79.pth" in err and "--cost latent" in err
     ctx8 = save_tiny_checkpoint(tmp_path / "ctx8", context_size=8)
     write_eval_index(tmp_path / "data_splits" / "toy" / "test" / "navigation_eval.pkl", [("traj_0", 3, 8, 8)])
     assert main(args[:2] + ["--checkpoint", str(ctx8)] + args[4:]) == 2

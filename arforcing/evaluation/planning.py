@@ -47,7 +47,7 @@ from arforcing.data.split import load_split_trajectories
 from arforcing.evaluation.stats import bootstrap_means
 from arforcing.metrics.trajectory import trajectory_metrics
 from arforcing.planning.cem import CEMConfig, Predictor, plan_open_loop, rank_proposals
-from arforcing.planning.costs import PlanningCost, build_cost
+from arforcing.planning.costs import PlanningCost, build_cost, check_cost_available
 from arforcing.planning.parameterization import (
     Parameterization,
     PlanPrior,
@@ -534,6 +534,7 @@ def register_plan(eval_subparsers) -> None:
 def setup_from_args(args: argparse.Namespace) -> tuple[CEMConfig, PlanPrior | None, PlanningModel]:
     """Cheap checks first (nothing loaded yet), then the checkpoint."""
     cem = CEMConfig(args.candidates, args.elites, args.repeats, args.iters, args.max_batch)
+    check_cost_available(args.cost, args.alexnet_weights)
     prior = None
     if args.prior_mean is not None or args.prior_std is not None:
         base = plan_prior(args.dataset)

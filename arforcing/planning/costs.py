@@ -103,6 +103,23 @@ class LPIPSCost(PlanningCost):
 COST_NAMES = ("lpips", "latent")
 
 
+def check_cost_available(name: str, alexnet_weights: str | None = None) -> None:
+    """Fail fast (before checkpoints or data are loaded) when `name` cannot be built here."""
+    if name not in COST_NAMES:
+        raise ValueError(f"unknown planning cost {name!r}; expected one of {', '.join(COST_NAMES)}")
+    if name == "lpips":
+        from arforcing.metrics.perceptual import ALEXNET_FILE, MetricUnavailable, resolve_weights_file
+
+        try:
+            resolve_weights_file(alexnet_weights, ALEXNET_FILE, "LPIPS AlexNet", "--alexnet-weights")
+        except MetricUnavailable as err:
+            raise CostUnavailableError(_unavailable(err)) from err
+
+
+def _unavailable(err: Exception) -> str:
+    return f"the LPIPS planning cost is unavailable: {err}; or plan with the weight-free latent distance: --cost latent"
+
+
 def build_cost(
     name: str,
     *,
@@ -130,7 +147,6 @@ def build_cost(
         try:
             path = resolve_weights_file(alexnet_weights, ALEXNET_FILE, "LPIPS AlexNet", "--alexnet-weights")
         except MetricUnavailable as err:
-            raise CostUnavailableError(f"the LPIPS planning cost is unavailable: {err}; or plan with the "
-                                       "weight-free latent distance: --cost latent") from err
+            raise CostUnavailableError(_unavailable(err)) from err
         metric, source = LPIPSMetric.from_alexnet_file(path, device), f"lpips v0.1 alex, trunk {path}"
     return LPIPSCost(metric, decode, batch_size, source)
