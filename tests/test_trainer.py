@@ -329,3 +329,22 @@ def test_smoke_config_learns_on_the_embedded_world(tmp_path_factory, objective):
     losses = [r["loss"] for r in read_metrics(out / "metrics.jsonl")]
     assert len(losses) == 40
     assert sum(losses[-8:]) / 8 < 0.5 * sum(losses[:8]) / 8
+
+
+def test_init_from_an_nwm_checkpoint_uses_its_ema_for_model_and_ema(tmp_path):
+    from arforcing.training.build import build_model, load_init_state
+
+    cfg = toy_config("parallel")
+    cfg.model.name, cfg.model.input_size, cfg.model.in_channels = "CDiT-N/2", S, C
+    raw, ema = toy_model(seed=1).state_dict(), toy_model(seed=2).state_dict()
+    path = tmp_path / "nwm.pth.tar"
+    torch.save({"model": {f"module.{k}": v for k, v in raw.items()}, "ema": ema, "opt": {}, "train_steps": 7}, path)
+    cfg.init.kind, cfg.init.path = "nwm", str(path)
+    cfg.model.context_noise_embed = True  # an option NWM lacks keeps its own (zero) init
+    model = build_model(cfg)
+    state = load_init_state(cfg, model)
+    for part in ("model", "ema"):
+        assert all(torch.equal(state[part][k], ema[k]) for k in ema)
+        extra = [k for k in state[part] if k.startswith("context_noise_embedder.")]
+        assert extra and all(torch.equal(state[part][k], model.state_dict()[k]) for k in extra)
+    model.load_state_dict(state["model"])  # strict: every key present

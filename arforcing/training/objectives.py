@@ -211,9 +211,12 @@ class ARForcingObjective(Objective):
             for key, value in terms.items():
                 sums[key] = sums.get(key, 0.0) + value.detach().float()
             metrics[f"loss_step_{i + 1:02d}"] = terms["loss"].detach().float()
+            # x̂0's own graph branch is not freed by the backward (the loss does not depend on it)
+            pred_xstart = out["pred_xstart"].detach()
+            del out, terms
             if i == L - 1:
                 break  # the last prediction conditions nothing
-            new = self._context_frame(model, diffusion, out["pred_xstart"], x0, t, noise, kwargs, ctx)
+            new = self._context_frame(model, diffusion, pred_xstart, x0, t, noise, kwargs, ctx)
             if noisy_context:
                 t_c = ctx.randint(self.cfg.context_noise_max_t + 1, B)
                 new = diffusion.q_sample(new, t_c, noise=ctx.randn(new.shape))

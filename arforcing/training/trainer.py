@@ -96,7 +96,8 @@ class Trainer:
             cleanup(env)
 
     # -- setup -------------------------------------------------------------------------------
-    def _setup(self, env: DistEnv) -> None:
+    def setup(self, env: DistEnv) -> None:
+        """Place the model, restore or initialise every piece of state (called by `fit`)."""
         cfg = self.cfg
         self.env = env
         self.ckpt_root = self.out_dir / "checkpoints"
@@ -107,6 +108,8 @@ class Trainer:
         resume = ckpt.find_resume_checkpoint(self.ckpt_root)
         self.resumed_from = resume
         model = self.model.to(env.device)
+        if self.tokenizer is not None:
+            self.tokenizer.to(env.device)  # on-the-fly encoding and pixel round trips run where the model does
         self.ema = EMA(model, cfg.ema.decay, cfg.ema.warmup)
         self.step = 0
         data_state = {"epoch": 0, "position": 0}
@@ -167,7 +170,7 @@ class Trainer:
 
     # -- loop --------------------------------------------------------------------------------
     def _fit(self, env: DistEnv) -> TrainResult:
-        self._setup(env)
+        self.setup(env)
         cfg = self.cfg
         logger = RunLogger(self.out_dir, enabled=env.is_main, start_step=self.step, max_steps=cfg.train.max_steps,
                            tensorboard=cfg.log.tensorboard, progress=cfg.log.progress)
@@ -175,7 +178,7 @@ class Trainer:
         metrics: dict[str, float] = {}
         try:
             while self.step < cfg.train.max_steps:
-                metrics = self._train_step()
+                metrics = self.train_step()
                 self.step += 1
                 logger.log(self.step, metrics)
                 if self.step % cfg.checkpoint.every == 0 or self.step == cfg.train.max_steps:
@@ -194,7 +197,8 @@ class Trainer:
                 out[key] = lat.reshape(*frames.shape[:2], *lat.shape[1:])
         return out
 
-    def _train_step(self) -> dict[str, float]:
+    def train_step(self) -> dict[str, float]:
+        """One optimizer step (all micro-batches); returns the step's metrics (after `setup`)."""
         cfg, o = self.cfg, self.cfg.optim
         start = time.perf_counter()
         lr = lr_at(self.step, o.lr, o.warmup_steps)
