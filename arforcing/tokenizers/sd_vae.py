@@ -41,7 +41,9 @@ class AutoencoderKLTokenizer(Tokenizer):
     ):
         super().__init__(device=device, batch_size=batch_size)
         self.name = name
-        self.vae = vae.eval().requires_grad_(False).to(self.device, dtype)
+        self.vae = vae.eval().requires_grad_(False).to(self.device)
+        if next(self.vae.parameters()).dtype != dtype:  # only cast when asked (diffusers warns on any cast)
+            self.vae.to(dtype=dtype)
         self.scale = float(scale)
         self.shift = float(shift)
         self.sample = bool(sample)
