@@ -80,7 +80,8 @@ def bench(args, param_name: str, cost_name: str) -> dict:
         "seconds_per_episode": round(sec, 3), "cpu_seconds_per_episode": round(sum(cpu) / len(cpu), 3),
         "candidate_frames_per_episode": cand_frames,
         "candidate_frames_per_s": round(cand_frames / sec, 2), "rollout_frames": res.rollout_frames,
-        "threads": torch.get_num_threads(), "torch": torch.__version__, "machine": platform.processor() or platform.machine(),
+        "threads": torch.get_num_threads(), "torch": torch.__version__,
+        "machine": platform.processor() or platform.machine(),
     }
 
 

@@ -131,7 +131,8 @@ def test_cem_batches_all_candidates_and_repeats_in_one_call():
     cfg = CEMConfig(candidates=12, elites=3, repeats=2, iters=2)
     x_cond = torch.zeros(3, 4, 3, 2, 2)
     goal = _goal_for(world, param, torch.tensor([[-0.1, 0.05, 0.1]] * 3))
-    res = cem_plan(world, LatentMSECost(), param, x_cond, goal, cfg, torch.Generator().manual_seed(0), plan_prior("recon"))
+    res = cem_plan(world, LatentMSECost(), param, x_cond, goal, cfg, torch.Generator().manual_seed(0),
+                   plan_prior("recon"))
     assert world.calls == [3 * 2 * 12, 3 * 2 * 12]
     assert res.z.shape == (3, 3) and res.actions.shape == (3, 8, 3)
     assert res.positions.shape == (3, 8, 2) and res.yaw.shape == (3, 8)

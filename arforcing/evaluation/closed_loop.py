@@ -47,6 +47,7 @@ from arforcing.evaluation.planning import (
     seed_for,
     setup_from_args,
     split_trajectories,
+    stable_identity,
     summarize,
     versions,
 )
@@ -80,7 +81,8 @@ class ClosedLoopConfig:
 
     def __post_init__(self) -> None:
         if not 1 <= self.execute <= DECISION_STEPS:
-            raise ValueError(f"execute must be in 1..{DECISION_STEPS} (steps of an {DECISION_STEPS}-step plan), got {self.execute}")
+            raise ValueError(f"execute must be in 1..{DECISION_STEPS} (steps of an {DECISION_STEPS}-step plan), "
+                             f"got {self.execute}")
         if self.episodes < 1 or self.budget_factor <= 0 or self.pos_tol <= 0 or self.yaw_tol <= 0:
             raise ValueError(f"episodes, budget_factor, pos_tol and yaw_tol must be positive: {self}")
 
@@ -100,7 +102,8 @@ class Episode:
     goal_frames: int
 
 
-def select_episodes(trajs: dict[str, Trajectory], goal_frames: int, n: int, context_size: int, seed: int) -> list[Episode]:
+def select_episodes(trajs: dict[str, Trajectory], goal_frames: int, n: int, context_size: int,
+                    seed: int) -> list[Episode]:
     """`n` (start, goal) pairs drawn without replacement from every valid start of every trajectory
     (all of them when there are fewer), reproducibly from (seed, goal_frames)."""
     pairs = [(name, s) for name, t in trajs.items() for s in range(context_size - 1, t.n_frames - goal_frames)]
@@ -184,7 +187,8 @@ def run_episode(world, model: PlanningModel, cost: PlanningCost, cfg: ClosedLoop
     success = float(reached)
     units = np.array([spacing, spacing, 1.0])
     driven_local = np.stack([_in_frame(start, p) for p in driven_arr]) / units
-    ref_local = np.stack([_in_frame(start, _pose(traj, i)) for i in range(episode.start, episode.start + k + 1)]) / units
+    ref_local = np.stack([_in_frame(start, _pose(traj, i))
+                          for i in range(episode.start, episode.start + k + 1)]) / units
     return {
         "index": episode.index, "traj": episode.traj, "start": episode.start, "goal_frames": k,
         "success": bool(reached),
@@ -252,11 +256,11 @@ def evaluate_closed_loop(
     if width < model.image_size and height < model.image_size:
         raise ValueError(f"the world renders {width}x{height} frames, smaller than the checkpoint's "
                          f"{model.image_size}x{model.image_size} input: planning would upsample every frame")
-    cost = build_cost(cfg.cost, decode=partial(model.tokenizer.decode, size=model.image_size), alexnet_weights=alexnet_weights,
-                      device=model.device, lpips_module=lpips_module)
+    cost = build_cost(cfg.cost, decode=partial(model.tokenizer.decode, size=model.image_size),
+                      alexnet_weights=alexnet_weights, device=model.device, lpips_module=lpips_module)
     episodes = {k: select_episodes(trajs, k, cfg.episodes, model.context_size, cfg.seed) for k in frames.values()}
-    fingerprint = {"schema": SCHEMA, "model": model.identity, "config": cfg.to_dict(), "dataset": dataset,
-                   "split": split, "cost": cost.name}
+    fingerprint = {"schema": SCHEMA, "model": stable_identity(model.identity), "config": cfg.to_dict(),
+                   "dataset": dataset, "split": split, "cost": cost.name}
     store = ResumeStore(Path(out_dir) / f"closed_loop_{dataset}.partial.json", fingerprint)
     total = sum(len(v) for v in episodes.values())
     done = sum(f"k{k}/{e.index}" in store for k, es in episodes.items() for e in es)

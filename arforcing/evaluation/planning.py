@@ -118,6 +118,11 @@ class PlanEvalConfig:
         return out
 
 
+def stable_identity(identity: dict) -> dict:
+    """A checkpoint identity without how its path was spelled (the weights hash identifies it)."""
+    return {k: v for k, v in identity.items() if k not in ("checkpoint", "weights_file", "label")}
+
+
 def seed_for(seed: int, *parts: object) -> int:
     """A 63-bit seed derived from the run seed and a key (horizon, sample index, ...): a sample's
     randomness does not depend on which other samples ran before it (resume-safe)."""
@@ -235,7 +240,8 @@ def cem_solver(
             out.append({
                 "index": t.index, "traj": t.traj, "curr": t.curr, "frames": h,
                 "metrics": _metrics(pos, yaw, gt),
-                "decision_cost": _rounded(plan.decision_cost[i].cpu()), "final_cost": _rounded(plan.final_cost[i].cpu()),
+                "decision_cost": _rounded(plan.decision_cost[i].cpu()),
+                "final_cost": _rounded(plan.final_cost[i].cpu()),
                 "plan": {"positions": _rounded(pos), "yaw": _rounded(yaw)},
                 "gt": {"positions": _rounded(gt[:, :2]), "yaw": _rounded(gt[:, 2])},
             })
@@ -315,6 +321,16 @@ class FramePlanningData:
         return relative_poses(t.position, t.yaw, curr, indices, self.spec)
 
 
+def evenly_spaced(items: list, limit: int | None) -> list:
+    """`limit` items spread evenly over `items` (all of them when limit is None or large)."""
+    if limit is not None and limit < 1:
+        raise ValueError(f"--limit must be >= 1, got {limit}")
+    if limit is None or limit >= len(items):
+        return items
+    keep = np.unique(np.linspace(0, len(items) - 1, limit).round().astype(np.int64))
+    return [items[k] for k in keep]
+
+
 def split_trajectories(paths: DatasetPaths, split: str) -> dict[str, Trajectory]:
     """The validated trajectories of `split`; an empty split is an error."""
     trajs = {t.name: t for t in load_split_trajectories(paths, split)}
@@ -360,9 +376,7 @@ def load_planning_tasks(
             )
         tasks.append(PlanTask(i, name, curr))
     n_index = len(tasks)
-    if limit is not None and limit < len(tasks):
-        keep = np.unique(np.linspace(0, len(tasks) - 1, max(limit, 1)).round().astype(np.int64))
-        tasks = [tasks[k] for k in keep]
+    tasks = evenly_spaced(tasks, limit)
     return tasks, trajs, {"source": source, "split": split, "n_index_entries": n_index, "n_samples": len(tasks)}
 
 
@@ -414,21 +428,23 @@ def evaluate_plan(
         for t in tasks:
             if t.traj not in trajs or t.curr - model.context_size + 1 < 0 or t.curr + n >= trajs[t.traj].n_frames:
                 raise DataFormatError(f"{proposals}: sample {t.index} ({t.traj!r}, curr {t.curr}) needs frames "
-                                      f"{t.curr - model.context_size + 1}..{t.curr + n} of a trajectory of the {split!r} split")
-        tasks = tasks[:limit] if limit is not None else tasks
+                                      f"{t.curr - model.context_size + 1}..{t.curr + n} of a trajectory of the "
+                                      f"{split!r} split")
+        tasks = evenly_spaced(tasks, limit)
         tasks_by_h = {n: tasks}
-        info = {"source": str(proposals), "split": split, "n_samples": len(tasks), "n_proposals": props.positions.shape[1]}
+        info = {"source": str(proposals), "split": split, "n_samples": len(tasks),
+                "n_proposals": props.positions.shape[1]}
     else:
         tasks, trajs, info = load_planning_tasks(paths, model.context_size, split=split, index=index, limit=limit)
         frames = [horizon_frames(s, spec.fps) for s in config.horizons_s]
         tasks_by_h = {h: [t for t in tasks if t.curr + h < trajs[t.traj].n_frames] for h in frames}
     check_compatible(model, trajs, dataset)
-    cost = build_cost(config.cost, decode=partial(model.tokenizer.decode, size=model.image_size), alexnet_weights=alexnet_weights,
-                      device=model.device, lpips_module=lpips_module)
+    cost = build_cost(config.cost, decode=partial(model.tokenizer.decode, size=model.image_size),
+                      alexnet_weights=alexnet_weights, device=model.device, lpips_module=lpips_module)
     data = FramePlanningData(trajs, spec, model, config.seed)
     out_dir = Path(out_dir)
     mode = "proposals" if proposals is not None else "cem"
-    fingerprint = {"schema": SCHEMA, "mode": mode, "model": model.identity, "config": config.to_dict(),
+    fingerprint = {"schema": SCHEMA, "mode": mode, "model": stable_identity(model.identity), "config": config.to_dict(),
                    "dataset": dataset, "index": info["source"], "cost": cost.name}
     store = ResumeStore(out_dir / f"plan_{dataset}.partial.json", fingerprint)
     if mode == "cem":
@@ -469,8 +485,8 @@ def planning_model(checkpoint: str, *, which: str = "ema", device: str = "cpu", 
                                    checkpoint=checkpoint, device=device).identity()
     predict = rollout_predictor(wm.model, wm.diffusion, sampler=sampler, steps=steps,
                                 context_update=context_update, tokenizer=wm.tokenizer)
-    return PlanningModel(predict, wm.tokenizer, wm.image_size, wm.context_size, (m.in_channels, m.input_size, m.input_size),
-                         torch.device(device), identity)
+    latent = (m.in_channels, m.input_size, m.input_size)
+    return PlanningModel(predict, wm.tokenizer, wm.image_size, wm.context_size, latent, torch.device(device), identity)
 
 
 def parse_floats(text: str) -> tuple[float, ...]:
@@ -520,11 +536,13 @@ def register_plan(eval_subparsers) -> None:
         description="Plan on the split's navigation_eval.pkl (or a generated index) for horizons of 2-16 s; "
                     "longer horizons chain 8-frame decisions in imagination. Resumable: rerun to continue.")
     add_common_args(p)
-    p.add_argument("--horizons", type=parse_floats, default=DEFAULT_HORIZONS_S, help="seconds, multiples of 2 (at 4 fps)")
+    p.add_argument("--horizons", type=parse_floats, default=DEFAULT_HORIZONS_S,
+                   help="seconds, multiples of 2 (at 4 fps)")
     p.add_argument("--index", default=None, help="planning index pickle or 'generate' (default: navigation_eval.pkl)")
     p.add_argument("--limit", type=int, default=None, help="evenly spaced subset of N samples")
     p.add_argument("--batch-size", type=int, default=1, help="samples planned together (paper: 1)")
-    p.add_argument("--proposals", default=None, help="score candidate trajectories from FILE (.json/.npz) instead of CEM")
+    p.add_argument("--proposals", default=None,
+                   help="score candidate trajectories from FILE (.json/.npz) instead of CEM")
     p.set_defaults(func=run_plan_command)
     from arforcing.evaluation.closed_loop import add_closed_loop_parser
 

@@ -8,8 +8,9 @@ A parameterisation maps a flat decision vector z (B, D) -- what CEM samples -- t
 Two are provided:
 
 `NWMParameterization` (D = 3) reproduces NWM's planner (tests/fixtures/REFERENCE_README.md
-section 4, `plan.*`; computed by `arforcing.data.actions.nwm_plan_deltas`): z = (x, y, yaw) where (x, y) is one min-max normalised per-step
-displacement repeated for all N steps and yaw is a turn in units of pi applied on the last step.
+section 4, `plan.*`; computed by `arforcing.data.actions.nwm_plan_deltas`): z = (x, y, yaw) where
+(x, y) is one min-max normalised per-step displacement repeated for all N steps and yaw is a turn
+in units of pi applied on the last step.
 The per-step yaw conditioning is the heading change of the unnormalised displacement (non-zero on
 the first step only) plus z_yaw * pi on the last step; the implied positions are the cumulative sum
 of the unnormalised displacements in the start frame (NWM's `get_action_torch`), the final yaw the
@@ -280,7 +281,8 @@ def load_proposals(path: str | Path, dataset: str | None = None) -> Proposals:
                 raise ValueError("give 'yaw' for every sample or for none")
             yaw = np.asarray([s["yaw"] for s in samples], dtype=np.float64) if all(has_yaw) else None
         except (KeyError, TypeError, ValueError) as err:
-            raise ValueError(f"{path}: bad sample ({err}); each needs traj, curr, positions (M, N, 2) of equal M, N") from err
+            raise ValueError(f"{path}: bad sample ({err}); each needs traj, curr, positions (M, N, 2) "
+                             "with the same M, N") from err
     if pos.ndim != 4 or pos.shape[-1] != 2 or pos.shape[0] != len(trajs) or len(currs) != len(trajs):
         raise ValueError(f"{path}: positions have shape {pos.shape}, expected (P={len(trajs)}, M, N, 2)")
     if yaw is not None and yaw.shape != pos.shape[:3]:
