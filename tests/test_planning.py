@@ -316,8 +316,12 @@ def test_eval_plan_is_deterministic_and_resume_matches_fresh(tmp_path):
     full = ep.evaluate_plan(model, tmp_path, "toy", tmp_path / "a", cfg, limit=2, progress=False)
     # simulate an interrupted run: only the first sample finished
     first = ep.evaluate_plan(model, tmp_path, "toy", tmp_path / "b", cfg, limit=1, progress=False)
-    partial = json.loads((tmp_path / "b" / "plan_toy.partial.json").read_text())
-    assert len(partial["records"]) == 1 and first["samples"][0] == full["samples"][0]
+    shards = list((tmp_path / "b" / "plan_toy.work").glob("shard_*.json"))
+    assert len(shards) == 1 and first["samples"][0] == full["samples"][0]
+    # resuming that directory with the full subset computes only the missing sample
+    resumed = ep.evaluate_plan(model, tmp_path, "toy", tmp_path / "b", cfg, limit=2, progress=False)
+    assert resumed["samples"] == full["samples"]
+    assert len(list((tmp_path / "b" / "plan_toy.work").glob("shard_*.json"))) == 2
 
 
 def test_eval_plan_bad_input(tmp_path):

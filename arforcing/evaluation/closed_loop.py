@@ -261,7 +261,7 @@ def evaluate_closed_loop(
     episodes = {k: select_episodes(trajs, k, cfg.episodes, model.context_size, cfg.seed) for k in frames.values()}
     fingerprint = {"schema": SCHEMA, "model": stable_identity(model.identity), "config": cfg.to_dict(),
                    "dataset": dataset, "split": split, "cost": cost.name}
-    store = ResumeStore(Path(out_dir) / f"closed_loop_{dataset}.partial.json", fingerprint)
+    store = ResumeStore(Path(out_dir) / f"closed_loop_{dataset}.work", fingerprint)
     total = sum(len(v) for v in episodes.values())
     done = sum(f"k{k}/{e.index}" in store for k, es in episodes.items() for e in es)
     bar = tqdm(total=total, initial=done, desc="closed-loop", unit="episode", disable=not progress, dynamic_ncols=True)

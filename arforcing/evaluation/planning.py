@@ -16,8 +16,8 @@ With `--proposals FILE` the planner does not search: it scores given candidate t
 NoMaD samples, the paper's "NWM + NoMaD xN") by the same cost and reports the chosen one's metrics
 (`load_proposals` documents the file format; see also docs/planning.md).
 
-Runs are resumable: every finished batch of samples is written atomically to
-`OUT/plan_<dataset>.partial.json` together with a fingerprint of the run's configuration; a rerun
+Runs are resumable: every finished batch of samples is written atomically as a shard under
+`OUT/plan_<dataset>.work/`, next to a fingerprint of the run's configuration (`run.json`); a rerun
 with the same configuration skips what is there, a different configuration is refused.
 """
 
@@ -130,32 +130,40 @@ def seed_for(seed: int, *parts: object) -> int:
 
 
 class ResumeStore:
-    """Finished records of a run, rewritten atomically after each batch, refused if the run differs."""
+    """Finished records of a run: a work directory with `run.json` (the run's fingerprint) and one
+    shard per finished batch, each written atomically, so resuming costs O(batch) I/O per batch
+    and a kill at any instant loses at most the batch in flight. A directory whose fingerprint
+    differs from the current run is refused (the message names the differing fields)."""
 
-    def __init__(self, path: Path, fingerprint: dict) -> None:
-        self.path = Path(path)
+    def __init__(self, work_dir: Path, fingerprint: dict) -> None:
+        self.dir = Path(work_dir)
         self.fingerprint = json.loads(json.dumps(fingerprint))  # normalise tuples etc.
         self.records: dict[str, dict] = {}
-        if self.path.is_file():
+        run = self.dir / "run.json"
+        if run.is_file():
             try:
-                saved = json.loads(self.path.read_text())
+                old = json.loads(run.read_text())
+                shards = [json.loads(f.read_text()) for f in sorted(self.dir.glob("shard_*.json"))]
             except json.JSONDecodeError as err:
-                raise ValueError(f"{self.path}: unreadable partial results ({err}); delete it to start over") from err
-            old = saved.get("fingerprint", {})
+                raise ValueError(f"{self.dir}: unreadable partial results ({err}); delete it to start over") from err
             if old != self.fingerprint:
                 diff = sorted(k for k in set(old) | set(self.fingerprint) if old.get(k) != self.fingerprint.get(k))
                 raise ValueError(
-                    f"{self.path}: partial results of a different run (differs in: {', '.join(diff)}); "
-                    "use another --out directory or delete the file to start over"
+                    f"{self.dir}: partial results of a different run (differs in: {', '.join(diff)}); "
+                    "use another --out directory or delete it to start over"
                 )
-            self.records = saved.get("records", {})
+            for shard in shards:
+                self.records.update(shard)
+        else:
+            atomic_write_json(run, self.fingerprint)
 
     def __contains__(self, key: str) -> bool:
         return key in self.records
 
     def add(self, records: dict[str, dict]) -> None:
+        name = hashlib.sha256("|".join(sorted(records)).encode()).hexdigest()[:16]
+        atomic_write_json(self.dir / f"shard_{name}.json", records, indent=None)
         self.records.update(records)
-        atomic_write_json(self.path, {"fingerprint": self.fingerprint, "records": self.records}, indent=None)
 
 
 def summarize(values: dict[str, list[float]], seed: int) -> dict:
@@ -445,7 +453,7 @@ def evaluate_plan(
     mode = "proposals" if proposals is not None else "cem"
     fingerprint = {"schema": SCHEMA, "mode": mode, "model": stable_identity(model.identity), "config": config.to_dict(),
                    "dataset": dataset, "index": info["source"], "cost": cost.name}
-    store = ResumeStore(out_dir / f"plan_{dataset}.partial.json", fingerprint)
+    store = ResumeStore(out_dir / f"plan_{dataset}.work", fingerprint)
     if mode == "cem":
         solve = cem_solver(model.predict, cost, param_factory, data, config, prior, model.device)
         groups = ("metrics",)
@@ -456,6 +464,8 @@ def evaluate_plan(
                                 progress=progress)
     for h, entry in zip(tasks_by_h, summary.values()):
         entry["n_excluded"] = len(tasks) - len(tasks_by_h[h])  # samples whose trajectory ends before t+H
+        if mode == "proposals":
+            entry.pop("decisions")  # proposals are scored whole, not as 8-frame decisions
     out = {
         "schema": SCHEMA, "mode": mode, "dataset": {"name": dataset, **spec.to_dict()}, "model": model.identity,
         "config": config.to_dict(), "cost": {"name": cost.name, "source": cost.source},
