@@ -16,7 +16,7 @@ import shlex
 
 # Modules of other components that add `eval` subcommands through a `register_*` function
 # (planning's adds `eval plan` and `eval closed-loop`).
-_EXTENSIONS = (("arforcing.evaluation.planning", "register_plan"),)
+_EXTENSIONS = (("arforcing.evaluation.planning_cli", "register_plan"),)
 
 
 def _floats(text: str) -> tuple[float, ...]:

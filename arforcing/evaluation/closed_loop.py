@@ -17,12 +17,12 @@ goal image), so far goals are reached by repeated short decisions.
 Per goal distance (2, 4, 8, 16 s = 8, 16, 32, 64 frames at 4 fps) it reports the success rate,
 SPL (success weighted by path length, Anderson et al. 2018: S * l / max(p, l) with l the
 reference path length -- the logged trajectory's, a feasible route -- and p the driven length),
-the final distance to the goal and collisions, each with a bootstrap 95% CI.
+the final distance to the goal and collisions, each with a bootstrap 95% CI. The command line is
+`arforcing.evaluation.planning_cli`.
 """
 
 from __future__ import annotations
 
-import argparse
 import math
 import time
 from dataclasses import asdict, dataclass, replace
@@ -40,12 +40,8 @@ from arforcing.data.registry import get_dataset
 from arforcing.evaluation.planning import (
     PlanningModel,
     ResumeStore,
-    add_common_args,
-    command_line,
     horizon_frames,
-    parse_floats,
     seed_for,
-    setup_from_args,
     split_trajectories,
     stable_identity,
     summarize,
@@ -293,34 +289,3 @@ def evaluate_closed_loop(
     }
     atomic_write_json(Path(out_dir) / f"closed_loop_{dataset}.json", out)
     return out
-
-
-# ============================================================================ CLI
-def add_closed_loop_parser(eval_subparsers) -> None:
-    """`eval closed-loop` (added by `arforcing.evaluation.planning.register_plan`)."""
-    c = eval_subparsers.add_parser(
-        "closed-loop", help="closed-loop planning in the embedded world: success rate, SPL, final distance",
-        description="Plan, execute in the world simulator, observe, re-plan until the goal pose (from a held-out "
-                    "trajectory, k frames after the start) is reached or the step budget runs out.")
-    add_common_args(c)
-    c.add_argument("--goals", type=parse_floats, default=(2, 4, 8, 16), help="goal distances in seconds")
-    c.add_argument("--episodes", type=int, default=8, help="episodes per goal distance")
-    c.add_argument("--execute", type=int, default=8, help="planned steps executed before re-planning (1-8)")
-    c.add_argument("--budget-factor", type=float, default=2.0, help="step budget = factor x goal frames")
-    c.add_argument("--pos-tol", type=float, default=2.0, help="goal position tolerance (spacing units)")
-    c.add_argument("--yaw-tol", type=float, default=math.pi / 6, help="goal yaw tolerance (radians)")
-    c.set_defaults(func=run_closed_loop_command)
-
-
-def run_closed_loop_command(args: argparse.Namespace) -> int:
-    cfg = ClosedLoopConfig(args.goals, args.episodes, args.execute, args.budget_factor, args.pos_tol, args.yaw_tol,
-                           args.param, args.cost, seed=args.seed)
-    cem, prior, model = setup_from_args(args)
-    result = evaluate_closed_loop(model, args.data, args.dataset, args.out, replace(cfg, cem=cem, prior=prior),
-                                  splits=args.splits, split=args.split, alexnet_weights=args.alexnet_weights,
-                                  command=command_line(args, "closed-loop"), progress=not args.no_progress)
-    for g, entry in result["horizons"].items():
-        cells = " ".join(f"{k}={v['mean']:.3g}" for k, v in entry["metrics"].items() if v)
-        print(f"{args.dataset} closed-loop {g}s ({entry['n']} episodes): {cells}")
-    print(f"wrote {Path(args.out) / f'closed_loop_{args.dataset}.json'}")
-    return 0

@@ -19,34 +19,44 @@ NoMaD samples, the paper's "NWM + NoMaD xN") by the same cost and reports the ch
 Runs are resumable: every finished batch of samples is written atomically as a shard under
 `OUT/plan_<dataset>.work/`, next to a fingerprint of the run's configuration (`run.json`); a rerun
 with the same configuration skips what is there, a different configuration is refused.
+
+The samples, frames and model interface are in `planning_data`; the command line (`eval plan`,
+`eval closed-loop`) is `planning_cli`, which imports this module only when a command runs.
 """
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
-import shlex
 import time
 from dataclasses import asdict, dataclass, replace
 from functools import partial
 from pathlib import Path
-from typing import Callable, Protocol
+from typing import Callable
 
 import numpy as np
 import torch
-from PIL import Image
 from tqdm import tqdm
 
-from arforcing.data.actions import relative_poses
-from arforcing.data.format import DataFormatError, DatasetPaths, Trajectory, read_eval_index
-from arforcing.data.images import load_frames
+from arforcing.data.format import DataFormatError, DatasetPaths
 from arforcing.data.registry import DatasetSpec, get_dataset
-from arforcing.data.split import load_split_trajectories
+from arforcing.evaluation.planning_data import (
+    DECISION_STRIDE,
+    FramePlanningData,
+    PlanningData,
+    PlanningModel,
+    PlanTask,
+    check_compatible,
+    evenly_spaced,
+    horizon_frames,
+    load_planning_tasks,
+    seed_for,
+    split_trajectories,
+)
 from arforcing.evaluation.stats import bootstrap_means
 from arforcing.metrics.trajectory import trajectory_metrics
 from arforcing.planning.cem import CEMConfig, Predictor, plan_open_loop, rank_proposals
-from arforcing.planning.costs import PlanningCost, build_cost, check_cost_available
+from arforcing.planning.costs import PlanningCost, build_cost
 from arforcing.planning.parameterization import (
     Parameterization,
     PlanPrior,
@@ -58,45 +68,10 @@ from arforcing.planning.parameterization import (
 )
 from arforcing.utils.io import atomic_write_json
 
-DECISION_STRIDE = 8  # frames per planning decision (paper appendix: stride 8, goal at +8)
 DEFAULT_HORIZONS_S = (2, 4, 8, 16)
 
 
-def horizon_frames(seconds: float, fps: float, stride: int = DECISION_STRIDE) -> int:
-    """Frames of a planning horizon; must be a whole number of decision strides."""
-    frames = seconds * fps
-    if frames <= 0 or abs(frames - round(frames)) > 1e-9 or round(frames) % stride:
-        raise ValueError(
-            f"planning horizon {seconds} s at {fps} fps = {frames:g} frames; expected a positive multiple "
-            f"of the {stride}-frame decision stride (at 4 fps: 2, 4, 6, 8, ... s)"
-        )
-    return int(round(frames))
-
-
 # ============================================================================ the evaluation run
-@dataclass(frozen=True)
-class PlanTask:
-    """One planning sample: the context ends at frame `curr` of `traj`; `index` is its position
-    in the planning index (the key for resuming)."""
-
-    index: int
-    traj: str
-    curr: int
-
-
-class PlanningData(Protocol):
-    """What the evaluation reads (see `FramePlanningData`)."""
-
-    def latents(self, traj: str, indices: list[int]) -> torch.Tensor:
-        """(N, C, h, w) latents of frames `indices`."""
-
-    def goals(self, cost: PlanningCost, traj: str, indices: list[int]) -> torch.Tensor:
-        """(N, ...) goal representations of frames `indices`, prepared for `cost`."""
-
-    def gt_poses(self, traj: str, curr: int, indices: list[int]) -> np.ndarray:
-        """(N, 3) poses of frames `indices` in frame `curr`: x, y in spacing units, wrapped dyaw."""
-
-
 @dataclass(frozen=True)
 class PlanEvalConfig:
     """Everything that determines the numbers of an open-loop planning run (goes into the JSON)."""
@@ -120,13 +95,6 @@ class PlanEvalConfig:
 def stable_identity(identity: dict) -> dict:
     """A checkpoint identity without how its path was spelled (the weights hash identifies it)."""
     return {k: v for k, v in identity.items() if k not in ("checkpoint", "weights_file", "label")}
-
-
-def seed_for(seed: int, *parts: object) -> int:
-    """A 63-bit seed derived from the run seed and a key (horizon, sample index, ...): a sample's
-    randomness does not depend on which other samples ran before it (resume-safe)."""
-    digest = hashlib.sha256(":".join(str(p) for p in (seed, *parts)).encode()).digest()
-    return int.from_bytes(digest[:8], "little") >> 1
 
 
 class ResumeStore:
@@ -287,121 +255,7 @@ def proposals_solver(
 
     return solve
 
-
-# ============================================================================ data and model
-@dataclass
-class PlanningModel:
-    """A world model as planning sees it: latent-level `predict`, its tokenizer and geometry.
-    `identity` (checkpoint path, weights hash, sampler, ...) goes into the output JSON."""
-
-    predict: Predictor
-    tokenizer: object
-    image_size: int
-    context_size: int
-    latent_shape: tuple[int, int, int]
-    device: torch.device
-    identity: dict
-
-
-class FramePlanningData:
-    """`PlanningData` over trajectories on disk: JPEG frames through the image pipeline, encoded
-    with the model's tokenizer (posterior draws seeded by the frames' identity, so reproducible)."""
-
-    def __init__(self, trajs: dict[str, Trajectory], spec: DatasetSpec, model: PlanningModel, seed: int = 0):
-        self.trajs, self.spec, self.model, self.seed = trajs, spec, model, seed
-
-    def _images(self, traj: str, indices: list[int]) -> torch.Tensor:
-        t = self.trajs[traj]
-        return load_frames([t.frame_path(i) for i in indices], self.model.image_size)
-
-    def latents(self, traj: str, indices: list[int]) -> torch.Tensor:
-        gen = torch.Generator().manual_seed(seed_for(self.seed, "encode", traj, *indices))
-        return self.model.tokenizer.encode(self._images(traj, indices).to(self.model.device), generator=gen)
-
-    def goals(self, cost: PlanningCost, traj: str, indices: list[int]) -> torch.Tensor:
-        if cost.uses_images:
-            return cost.goal_from_image(self._images(traj, indices).to(self.model.device))
-        return cost.goal_from_latent(self.latents(traj, indices))
-
-    def gt_poses(self, traj: str, curr: int, indices: list[int]) -> np.ndarray:
-        t = self.trajs[traj]
-        return relative_poses(t.position, t.yaw, curr, indices, self.spec)
-
-
-def evenly_spaced(items: list, limit: int | None) -> list:
-    """`limit` items spread evenly over `items` (all of them when limit is None or large)."""
-    if limit is not None and limit < 1:
-        raise ValueError(f"--limit must be >= 1, got {limit}")
-    if limit is None or limit >= len(items):
-        return items
-    keep = np.unique(np.linspace(0, len(items) - 1, limit).round().astype(np.int64))
-    return [items[k] for k in keep]
-
-
-def split_trajectories(paths: DatasetPaths, split: str) -> dict[str, Trajectory]:
-    """The validated trajectories of `split`; an empty split is an error."""
-    trajs = {t.name: t for t in load_split_trajectories(paths, split)}
-    if not trajs:
-        raise ValueError(f"{paths.split_file(split)}: the {split!r} split of dataset {paths.dataset!r} is empty; "
-                         "nothing to plan")
-    return trajs
-
-
-def load_planning_tasks(
-    paths: DatasetPaths, context_size: int, *, split: str = "test", index: str | None = None,
-    index_stride: int = 16, limit: int | None = None,
-) -> tuple[list[PlanTask], dict[str, Trajectory], dict]:
-    """Planning samples of `split`: its `navigation_eval.pkl` (or `index` = a path / "generate").
-
-    Every entry is checked before any work: its trajectory is in the split, the K context frames
-    and the goal range (curr + max_goal) lie inside the trajectory, and the first decision's goal
-    (curr + 8) exists. `limit` keeps an evenly spaced subset. Returns tasks, trajectories, index info.
-    """
-    split_file = paths.split_file(split)
-    trajs = split_trajectories(paths, split)
-    default = paths.eval_index(split, "navigation_eval")
-    index = index or (str(default) if default.is_file() else "generate")
-    if index == "generate":
-        entries = [(n, c, DECISION_STRIDE, DECISION_STRIDE) for n, t in trajs.items()
-                   for c in range(context_size - 1, t.n_frames - DECISION_STRIDE, index_stride)]
-        source = f"generated (stride {index_stride}, goal +{DECISION_STRIDE})"
-    else:
-        entries, source = read_eval_index(index), index
-    if not entries:
-        raise ValueError(f"planning index {source} of split {split!r} has no entries")
-    tasks = []
-    for i, (name, curr, _, max_goal) in enumerate(entries):
-        if name not in trajs:
-            raise DataFormatError(f"planning index {source}: entry {i} names trajectory {name!r}, not in {split_file}")
-        n = trajs[name].n_frames
-        last = curr + max(max_goal, DECISION_STRIDE)
-        if curr - context_size + 1 < 0 or last >= n:
-            raise DataFormatError(
-                f"planning index {source}: entry {i} ({name!r}, curr_time {curr}, max_goal {max_goal}) needs frames "
-                f"{curr - context_size + 1}..{last} (context {context_size}, goal >= +{DECISION_STRIDE}) but the "
-                f"trajectory has frames 0..{n - 1}"
-            )
-        tasks.append(PlanTask(i, name, curr))
-    n_index = len(tasks)
-    tasks = evenly_spaced(tasks, limit)
-    return tasks, trajs, {"source": source, "split": split, "n_index_entries": n_index, "n_samples": len(tasks)}
-
-
-def check_compatible(model: PlanningModel, trajs: dict[str, Trajectory], dataset: str) -> None:
-    """Refuse a checkpoint whose input the dataset cannot feed (before any long work)."""
-    first = next(iter(trajs.values()))
-    with Image.open(first.frame_path(0)) as img:
-        width, height = img.size
-    if width < model.image_size and height < model.image_size:
-        raise ValueError(f"dataset {dataset!r} frames are {width}x{height}, smaller than the checkpoint's "
-                         f"{model.image_size}x{model.image_size} input: planning would upsample every frame")
-    got = tuple(model.tokenizer.latent_shape(model.image_size))
-    if got != tuple(model.latent_shape):
-        raise ValueError(f"tokenizer latents {got} at {model.image_size} px do not match the checkpoint's "
-                         f"input {tuple(model.latent_shape)}")
-
-
-# ============================================================================ the command
+# ============================================================================ the whole evaluation
 SCHEMA = "arforcing.eval.plan/1"
 
 
@@ -479,7 +333,7 @@ def evaluate_plan(
     return out
 
 
-# ============================================================================ CLI
+# ============================================================================ loading a checkpoint
 def planning_model(checkpoint: str, *, which: str = "ema", device: str = "cpu", sampler: str = "ddim",
                    steps: int | str = 10, context_update: str = "latent", tokenizer: str | None = None,
                    tokenizer_path: str | None = None, image_size: int | None = None) -> PlanningModel:
@@ -496,108 +350,3 @@ def planning_model(checkpoint: str, *, which: str = "ema", device: str = "cpu", 
                                 context_update=context_update, tokenizer=wm.tokenizer)
     latent = (m.in_channels, m.input_size, m.input_size)
     return PlanningModel(predict, wm.tokenizer, wm.image_size, wm.context_size, latent, torch.device(device), identity)
-
-
-def parse_floats(text: str) -> tuple[float, ...]:
-    try:
-        values = tuple(float(x) for x in text.split(",") if x.strip())
-    except ValueError:
-        values = ()
-    if not values:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}")
-    return values
-
-
-def add_common_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--checkpoint", required=True, help="training run / checkpoint dir or a model dir (config.json)")
-    p.add_argument("--data", required=True, help="dataset root (GNM/NWM format)")
-    p.add_argument("--dataset", required=True, help="dataset name under ROOT")
-    p.add_argument("--out", required=True, help="output directory (JSON; partial results for resuming)")
-    p.add_argument("--cost", choices=("lpips", "latent"), default="lpips",
-                   help="terminal cost: LPIPS to the goal image (paper; needs AlexNet weights) or latent MSE")
-    p.add_argument("--alexnet-weights", default=None, help="torchvision alexnet-owt-7be5be79.pth for LPIPS")
-    p.add_argument("--param", choices=("nwm", "per_step"), default="nwm", help="action parameterisation searched")
-    p.add_argument("--candidates", type=int, default=120)
-    p.add_argument("--elites", type=int, default=5)
-    p.add_argument("--repeats", type=int, default=3, help="rollouts per candidate, costs averaged")
-    p.add_argument("--iters", type=int, default=1, help="CEM iterations (NWM's planning command: 1)")
-    p.add_argument("--max-batch", type=int, default=None, help="split the candidate batch into chunks of N rows")
-    p.add_argument("--prior-mean", type=parse_floats, default=None, help="x,y,yaw initial mean (NWM sample space)")
-    p.add_argument("--prior-std", type=parse_floats, default=None, help="x,y,yaw initial std")
-    p.add_argument("--sampler", choices=("ddim", "ddpm"), default="ddim")
-    p.add_argument("--steps", default="10", help="denoising steps per frame (NWM: ddpm 250)")
-    p.add_argument("--context-update", choices=("latent", "pixel_roundtrip"), default="latent")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--split", default="test")
-    p.add_argument("--splits", default=None, help="splits folder (NWM checkout layout); default ROOT/data_splits")
-    p.add_argument("--which", choices=("ema", "model"), default="ema")
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--tokenizer", default=None, help="model dirs without a training config only")
-    p.add_argument("--tokenizer-path", default=None, help="model dirs without a training config only")
-    p.add_argument("--image-size", type=int, default=None, help="model dirs without a training config only")
-    p.add_argument("--no-progress", action="store_true")
-
-
-def register_plan(eval_subparsers) -> None:
-    """Add `eval plan` and `eval closed-loop` (called by arforcing.commands.eval)."""
-    p = eval_subparsers.add_parser(
-        "plan", help="open-loop planning: CEM with the world model, ATE/RPE/PosErr/YawErr per horizon",
-        description="Plan on the split's navigation_eval.pkl (or a generated index) for horizons of 2-16 s; "
-                    "longer horizons chain 8-frame decisions in imagination. Resumable: rerun to continue.")
-    add_common_args(p)
-    p.add_argument("--horizons", type=parse_floats, default=DEFAULT_HORIZONS_S,
-                   help="seconds, multiples of 2 (at 4 fps)")
-    p.add_argument("--index", default=None, help="planning index pickle or 'generate' (default: navigation_eval.pkl)")
-    p.add_argument("--limit", type=int, default=None, help="evenly spaced subset of N samples")
-    p.add_argument("--batch-size", type=int, default=1, help="samples planned together (paper: 1)")
-    p.add_argument("--proposals", default=None,
-                   help="score candidate trajectories from FILE (.json/.npz) instead of CEM")
-    p.set_defaults(func=run_plan_command)
-    from arforcing.evaluation.closed_loop import add_closed_loop_parser
-
-    add_closed_loop_parser(eval_subparsers)
-
-
-def setup_from_args(args: argparse.Namespace) -> tuple[CEMConfig, PlanPrior | None, PlanningModel]:
-    """Cheap checks first (nothing loaded yet), then the checkpoint."""
-    cem = CEMConfig(args.candidates, args.elites, args.repeats, args.iters, args.max_batch)
-    check_cost_available(args.cost, args.alexnet_weights)
-    prior = None
-    if args.prior_mean is not None or args.prior_std is not None:
-        base = plan_prior(args.dataset)
-        prior = PlanPrior(tuple(args.prior_mean or base.mean), tuple(args.prior_std or base.std), source="command line")
-    steps = int(args.steps) if str(args.steps).isdigit() else args.steps
-    model = planning_model(args.checkpoint, which=args.which, device=args.device, sampler=args.sampler, steps=steps,
-                           context_update=args.context_update, tokenizer=args.tokenizer,
-                           tokenizer_path=args.tokenizer_path, image_size=args.image_size)
-    return cem, prior, model
-
-
-def command_line(args: argparse.Namespace, name: str) -> str:
-    """The full command with every option spelled out, to reproduce a run."""
-    parts = ["arforcing", "eval", name]
-    for key, value in vars(args).items():
-        if key in {"func", "command", "eval_command", "no_progress"} or value is None or value is False:
-            continue
-        parts.append("--" + key.replace("_", "-"))
-        if value is not True:
-            parts.append(",".join(f"{v:g}" for v in value) if isinstance(value, tuple) else str(value))
-    return " ".join(shlex.quote(p) for p in parts)
-
-
-def run_plan_command(args: argparse.Namespace) -> int:
-    cfg = PlanEvalConfig(args.horizons, args.param, args.cost, None, None, args.seed, args.batch_size)
-    if args.batch_size < 1:
-        raise ValueError(f"--batch-size must be >= 1, got {args.batch_size}")
-    for s in args.horizons:
-        horizon_frames(s, get_dataset(args.dataset, root=args.data).fps)
-    cem, prior, model = setup_from_args(args)
-    result = evaluate_plan(model, args.data, args.dataset, args.out, replace(cfg, cem=cem, prior=prior),
-                           splits=args.splits, split=args.split, index=args.index, limit=args.limit,
-                           proposals=args.proposals, alexnet_weights=args.alexnet_weights,
-                           command=command_line(args, "plan"), progress=not args.no_progress)
-    for h, entry in result["horizons"].items():
-        cells = " ".join(f"{k}={v['mean']:.4g}" for k, v in entry["metrics"].items() if v)
-        print(f"{args.dataset} plan {h}s ({entry['n']} samples): {cells}")
-    print(f"wrote {Path(args.out) / f'plan_{args.dataset}.json'}")
-    return 0

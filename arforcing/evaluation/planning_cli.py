@@ -1,0 +1,166 @@
+"""The command line of the planning evaluations: `arforcing eval plan` and `arforcing eval closed-loop`.
+
+`register_plan` (called by `arforcing.commands.eval`) adds both subcommands. This module imports
+only the standard library at import time -- building the parser for `arforcing --help` must not
+load torch -- and the evaluations (`planning`, `closed_loop`) are imported when a command runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import shlex
+from dataclasses import replace
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from arforcing.evaluation.planning_data import PlanningModel
+    from arforcing.planning.cem import CEMConfig
+    from arforcing.planning.parameterization import PlanPrior
+
+
+def parse_floats(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        values = ()
+    if not values:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}")
+    return values
+
+
+def add_common_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--checkpoint", required=True, help="training run / checkpoint dir or a model dir (config.json)")
+    p.add_argument("--data", required=True, help="dataset root (GNM/NWM format)")
+    p.add_argument("--dataset", required=True, help="dataset name under ROOT")
+    p.add_argument("--out", required=True, help="output directory (JSON; partial results for resuming)")
+    p.add_argument("--cost", choices=("lpips", "latent"), default="lpips",
+                   help="terminal cost: LPIPS to the goal image (paper; needs AlexNet weights) or latent MSE")
+    p.add_argument("--alexnet-weights", default=None, help="torchvision alexnet-owt-7be5be79.pth for LPIPS")
+    p.add_argument("--param", choices=("nwm", "per_step"), default="nwm", help="action parameterisation searched")
+    p.add_argument("--candidates", type=int, default=120)
+    p.add_argument("--elites", type=int, default=5)
+    p.add_argument("--repeats", type=int, default=3, help="rollouts per candidate, costs averaged")
+    p.add_argument("--iters", type=int, default=1, help="CEM iterations (NWM's planning command: 1)")
+    p.add_argument("--max-batch", type=int, default=None, help="split the candidate batch into chunks of N rows")
+    p.add_argument("--prior-mean", type=parse_floats, default=None, help="x,y,yaw initial mean (NWM sample space)")
+    p.add_argument("--prior-std", type=parse_floats, default=None, help="x,y,yaw initial std")
+    p.add_argument("--sampler", choices=("ddim", "ddpm"), default="ddim")
+    p.add_argument("--steps", default="10", help="denoising steps per frame (NWM: ddpm 250)")
+    p.add_argument("--context-update", choices=("latent", "pixel_roundtrip"), default="latent")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--split", default="test")
+    p.add_argument("--splits", default=None, help="splits folder (NWM checkout layout); default ROOT/data_splits")
+    p.add_argument("--which", choices=("ema", "model"), default="ema")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--tokenizer", default=None, help="model dirs without a training config only")
+    p.add_argument("--tokenizer-path", default=None, help="model dirs without a training config only")
+    p.add_argument("--image-size", type=int, default=None, help="model dirs without a training config only")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def register_plan(eval_subparsers) -> None:
+    """Add `eval plan` and `eval closed-loop` (called by arforcing.commands.eval)."""
+    p = eval_subparsers.add_parser(
+        "plan", help="open-loop planning: CEM with the world model, ATE/RPE/PosErr/YawErr per horizon",
+        description="Plan on the split's navigation_eval.pkl (or a generated index) for horizons of 2-16 s; "
+                    "longer horizons chain 8-frame decisions in imagination. Resumable: rerun to continue.")
+    add_common_args(p)
+    # None = planning.DEFAULT_HORIZONS_S, filled in by run_plan_command (importing it here would load torch)
+    p.add_argument("--horizons", type=parse_floats, default=None,
+                   help="seconds, multiples of 2 (at 4 fps)")
+    p.add_argument("--index", default=None, help="planning index pickle or 'generate' (default: navigation_eval.pkl)")
+    p.add_argument("--limit", type=int, default=None, help="evenly spaced subset of N samples")
+    p.add_argument("--batch-size", type=int, default=1, help="samples planned together (paper: 1)")
+    p.add_argument("--proposals", default=None,
+                   help="score candidate trajectories from FILE (.json/.npz) instead of CEM")
+    p.set_defaults(func=run_plan_command)
+    add_closed_loop_parser(eval_subparsers)
+
+
+def add_closed_loop_parser(eval_subparsers) -> None:
+    """`eval closed-loop` (added by `register_plan`)."""
+    c = eval_subparsers.add_parser(
+        "closed-loop", help="closed-loop planning in the embedded world: success rate, SPL, final distance",
+        description="Plan, execute in the world simulator, observe, re-plan until the goal pose (from a held-out "
+                    "trajectory, k frames after the start) is reached or the step budget runs out.")
+    add_common_args(c)
+    c.add_argument("--goals", type=parse_floats, default=(2, 4, 8, 16), help="goal distances in seconds")
+    c.add_argument("--episodes", type=int, default=8, help="episodes per goal distance")
+    c.add_argument("--execute", type=int, default=8, help="planned steps executed before re-planning (1-8)")
+    c.add_argument("--budget-factor", type=float, default=2.0, help="step budget = factor x goal frames")
+    c.add_argument("--pos-tol", type=float, default=2.0, help="goal position tolerance (spacing units)")
+    c.add_argument("--yaw-tol", type=float, default=math.pi / 6, help="goal yaw tolerance (radians)")
+    c.set_defaults(func=run_closed_loop_command)
+
+
+def setup_from_args(args: argparse.Namespace) -> tuple[CEMConfig, PlanPrior | None, PlanningModel]:
+    """Cheap checks first (nothing loaded yet), then the checkpoint."""
+    from arforcing.evaluation.planning import planning_model
+    from arforcing.planning.cem import CEMConfig
+    from arforcing.planning.costs import check_cost_available
+    from arforcing.planning.parameterization import PlanPrior, plan_prior
+
+    cem = CEMConfig(args.candidates, args.elites, args.repeats, args.iters, args.max_batch)
+    check_cost_available(args.cost, args.alexnet_weights)
+    prior = None
+    if args.prior_mean is not None or args.prior_std is not None:
+        base = plan_prior(args.dataset)
+        prior = PlanPrior(tuple(args.prior_mean or base.mean), tuple(args.prior_std or base.std), source="command line")
+    steps = int(args.steps) if str(args.steps).isdigit() else args.steps
+    model = planning_model(args.checkpoint, which=args.which, device=args.device, sampler=args.sampler, steps=steps,
+                           context_update=args.context_update, tokenizer=args.tokenizer,
+                           tokenizer_path=args.tokenizer_path, image_size=args.image_size)
+    return cem, prior, model
+
+
+def command_line(args: argparse.Namespace, name: str) -> str:
+    """The full command with every option spelled out, to reproduce a run."""
+    parts = ["arforcing", "eval", name]
+    for key, value in vars(args).items():
+        if key in {"func", "command", "eval_command", "no_progress"} or value is None or value is False:
+            continue
+        parts.append("--" + key.replace("_", "-"))
+        if value is not True:
+            parts.append(",".join(f"{v:g}" for v in value) if isinstance(value, tuple) else str(value))
+    return " ".join(shlex.quote(p) for p in parts)
+
+
+def run_plan_command(args: argparse.Namespace) -> int:
+    from arforcing.data.registry import get_dataset
+    from arforcing.evaluation.planning import DEFAULT_HORIZONS_S, PlanEvalConfig, evaluate_plan, horizon_frames
+
+    if args.horizons is None:
+        args.horizons = DEFAULT_HORIZONS_S  # before command_line(), which spells out every option
+    cfg = PlanEvalConfig(args.horizons, args.param, args.cost, None, None, args.seed, args.batch_size)
+    if args.batch_size < 1:
+        raise ValueError(f"--batch-size must be >= 1, got {args.batch_size}")
+    for s in args.horizons:
+        horizon_frames(s, get_dataset(args.dataset, root=args.data).fps)
+    cem, prior, model = setup_from_args(args)
+    result = evaluate_plan(model, args.data, args.dataset, args.out, replace(cfg, cem=cem, prior=prior),
+                           splits=args.splits, split=args.split, index=args.index, limit=args.limit,
+                           proposals=args.proposals, alexnet_weights=args.alexnet_weights,
+                           command=command_line(args, "plan"), progress=not args.no_progress)
+    for h, entry in result["horizons"].items():
+        cells = " ".join(f"{k}={v['mean']:.4g}" for k, v in entry["metrics"].items() if v)
+        print(f"{args.dataset} plan {h}s ({entry['n']} samples): {cells}")
+    print(f"wrote {Path(args.out) / f'plan_{args.dataset}.json'}")
+    return 0
+
+
+def run_closed_loop_command(args: argparse.Namespace) -> int:
+    from arforcing.evaluation.closed_loop import ClosedLoopConfig, evaluate_closed_loop
+
+    cfg = ClosedLoopConfig(args.goals, args.episodes, args.execute, args.budget_factor, args.pos_tol, args.yaw_tol,
+                           args.param, args.cost, seed=args.seed)
+    cem, prior, model = setup_from_args(args)
+    result = evaluate_closed_loop(model, args.data, args.dataset, args.out, replace(cfg, cem=cem, prior=prior),
+                                  splits=args.splits, split=args.split, alexnet_weights=args.alexnet_weights,
+                                  command=command_line(args, "closed-loop"), progress=not args.no_progress)
+    for g, entry in result["horizons"].items():
+        cells = " ".join(f"{k}={v['mean']:.3g}" for k, v in entry["metrics"].items() if v)
+        print(f"{args.dataset} closed-loop {g}s ({entry['n']} episodes): {cells}")
+    print(f"wrote {Path(args.out) / f'closed_loop_{args.dataset}.json'}")
+    return 0
