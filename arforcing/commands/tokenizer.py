@@ -6,8 +6,10 @@ import argparse
 import json
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import numpy as np
+if TYPE_CHECKING:  # numpy is imported by the commands: building the parser stays standard-library only
+    import numpy as np
 
 
 def _int_list(text: str) -> tuple[int, ...]:
@@ -78,6 +80,8 @@ def _frame_paths(args, rng: np.random.Generator) -> tuple[list, list]:
     Trajectories come from the train / test split files; a dataset without split files gets a
     seeded 90/10 split of its trajectories, so held-out frames never come from training trajectories.
     """
+    import numpy as np
+
     from arforcing.data.format import DatasetPaths, load_trajectory, read_split
     from arforcing.data.split import make_splits
 
@@ -120,6 +124,7 @@ def _load_u8(frame_paths, size: int):
 
 
 def _train(args: argparse.Namespace) -> int:
+    import numpy as np
     import torch
 
     from arforcing.tokenizers.learned_vae import METADATA_FILE, LearnedVAEConfig, save_learned_vae

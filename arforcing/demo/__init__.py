@@ -7,8 +7,17 @@ See pipeline.py (stages and the run directory), profiles.py (sizes and budgets),
 (the statistics in summary.json).
 """
 
-from arforcing.demo.pipeline import Demo, run_demo
-from arforcing.demo.profiles import PROFILES, DemoProfile, get_profile
-from arforcing.demo.table import format_summary
+import importlib
+
+# Exported name -> submodule, imported on first use (PEP 562 module __getattr__): `arforcing --help`
+# reads only the profiles and must not import the pipeline (torch, torchvision).
+_EXPORTS = {"PROFILES": "profiles", "Demo": "pipeline", "DemoProfile": "profiles", "format_summary": "table",
+            "get_profile": "profiles", "run_demo": "pipeline"}
 
 __all__ = ["PROFILES", "Demo", "DemoProfile", "format_summary", "get_profile", "run_demo"]
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(f"arforcing.demo.{_EXPORTS[name]}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
