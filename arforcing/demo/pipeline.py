@@ -53,7 +53,9 @@ def environments(p: DemoProfile) -> tuple[list[str], list[str]]:
 def _check_run_dir(out: Path, p: DemoProfile) -> None:
     """DIR/demo.json pins the profile: resuming with another one would mix incompatible results."""
     path = out / "demo.json"
-    wanted = {"format": RUN_FORMAT, "profile": profile_dict(p), "digest": section_digest(profile_dict(p))}
+    # the number of seeds and the budgets do not change any stage's results: more seeds extend a run
+    pinned = {k: v for k, v in profile_dict(p).items() if k not in ("seeds", "budget_s", "description")}
+    wanted = {"format": RUN_FORMAT, "profile": pinned, "digest": section_digest(pinned)}
     if path.is_file():
         old = json.loads(path.read_text())
         if old.get("digest") != wanted["digest"]:

@@ -53,7 +53,7 @@ class TokenizerSpec:
 
 @dataclass(frozen=True)
 class ModelSpec:
-    name: str = "CDiT-T/4"  # arforcing.models.CDiT_models key
+    name: str = "CDiT-S/4"  # arforcing.models.CDiT_models key (the demo adds the /4 sizes, see training.py)
     context_size: int = 4
     learn_sigma: bool = False
     parameterization: str = "x0"  # eps | x0 | v
@@ -78,7 +78,7 @@ class TrainSpec:
     pretrain_steps: int = 400
     fork_steps: int = 200  # optimizer steps of every forked arm (equal across arms)
     checkpoint_every: int = 100
-    num_threads: int = 2
+    num_threads: int = 1  # the 2-core VM delivers about one core of throughput: 2 threads oversubscribe it
 
     @property
     def frames_per_step(self) -> int:
@@ -182,7 +182,7 @@ MINI = DemoProfile(
     tokenizer=TokenizerSpec(image_size=16),
     model=ModelSpec(name="CDiT-N/4", diffusion_steps=100),
     train=TrainSpec(batch_size=4, goals_per_obs=2, min_goal=-8, max_goal=8, pretrain_steps=12, fork_steps=6,
-                    warmup_steps=2, checkpoint_every=6, ema_decay=0.9, num_threads=1),
+                    warmup_steps=2, checkpoint_every=6, ema_decay=0.9),
     arms=(ArmSpec("parallel", "parallel", label="continued parallel"),
           ArmSpec("ar_L2", "ar_forcing", len_traj_pred=2, label="AR Forcing L=2")),
     eval=EvalSpec(horizons_s=(1, 2), samples=3, batch_size=4, steps=3, n_boot=200, video_samples=1,
@@ -196,11 +196,12 @@ QUICK = DemoProfile(
     description="the README default: the whole pipeline and the trend in <= 15 min on 2 CPU cores, one seed",
     world=WorldSpec(preset="quick", trajectories=40, frames=100, size=48),
     tokenizer=TokenizerSpec(image_size=32),
-    model=ModelSpec(name="CDiT-T/4"),
-    train=TrainSpec(pretrain_steps=500, fork_steps=160),
+    model=ModelSpec(name="CDiT-S/4"),
+    train=TrainSpec(pretrain_steps=360, fork_steps=120),
     arms=CORE_ARMS,
-    eval=EvalSpec(samples=6, batch_size=6),
-    budget_s={"world": 120, "tokenizer": 1, "latents": 30, "pretrain": 330, "arms": 220, "eval": 150, "report": 20},
+    eval=EvalSpec(samples=6, batch_size=6, plan_horizons_s=(2,), plan_samples=2, closed_loop_episodes=1,
+                  closed_loop_execute=8),
+    budget_s={"world": 100, "tokenizer": 1, "latents": 15, "pretrain": 360, "arms": 240, "eval": 160, "report": 25},
 )
 
 FULL = DemoProfile(
@@ -208,7 +209,7 @@ FULL = DemoProfile(
     description="the run whose statistics count: 3 seeds, the len_traj_pred ablation, scratch and the levers (<= 2 h)",
     world=WorldSpec(preset="quick", trajectories=80, frames=100, size=48),
     tokenizer=TokenizerSpec(image_size=32),
-    model=ModelSpec(name="CDiT-T/4"),
+    model=ModelSpec(name="CDiT-S/4"),
     train=TrainSpec(pretrain_steps=1200, fork_steps=400),
     arms=CORE_ARMS + FULL_EXTRA_ARMS,
     eval=EvalSpec(samples=16, batch_size=8, plan_horizons_s=(2, 4, 8), plan_samples=6, closed_loop_goals_s=(2, 4),

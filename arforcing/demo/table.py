@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from typing import Sequence
 
+from arforcing.demo.summary import TRAIN_GROUP
 from arforcing.metrics import METRICS
 
 TABLE_METRICS = ("psnr", "ssim", "lpips", "dreamsim")
@@ -48,12 +49,20 @@ def _format_grid(title: str, horizons: Sequence[float], rows: list[tuple[str, li
     return "\n".join(lines)
 
 
-def format_summary(summary: dict, metrics: Sequence[str] = TABLE_METRICS, reference: str = "parallel") -> str:
-    """The text tables printed at the end of `arforcing demo`."""
+def default_groups(summary: dict) -> list[str]:
+    """The pooled training environments (when there are several) and every held-out environment."""
+    envs = summary.get("environments", {})
+    if TRAIN_GROUP not in envs:
+        return list(envs)
+    return [g for g, members in envs.items() if g == TRAIN_GROUP or members[0] not in envs[TRAIN_GROUP]]
+
+
+def format_summary(summary: dict, metrics: Sequence[str] = TABLE_METRICS, groups: Sequence[str] | None = None) -> str:
+    """The text tables printed at the end of `arforcing demo` (every group is in summary.json)."""
     out = []
     absent = summary.get("absent_metrics", {})
     visual = summary.get("visual", {})
-    groups = list(summary.get("environments", {}))
+    groups = list(groups) if groups is not None else default_groups(summary)
     arms = list(visual)
     for group in groups:
         modes = sorted({m for arm in arms for m in visual[arm].get(group, {})})
@@ -88,12 +97,12 @@ def format_summary(summary: dict, metrics: Sequence[str] = TABLE_METRICS, refere
         block, diffs = summary.get(kind, {}), summary.get(f"{kind}_differences", {})
         lines = []
         for arm, per_group in block.items():
-            for group, per_h in per_group.items():
+            for group, per_h in ((g, v) for g, v in per_group.items() if g in groups):
                 for sec, per_metric in per_h.items():
                     cells = ", ".join(f"{m} {_cell(v)}" for m, v in per_metric.items())
                     lines.append(f"  {arm:16s} {group:16s} {sec:>4s}s  {cells}")
         for key, per_group in diffs.items():
-            for group, per_h in per_group.items():
+            for group, per_h in ((g, v) for g, v in per_group.items() if g in groups):
                 for sec, per_metric in per_h.items():
                     cells = ", ".join(f"{m} {_diff_cell(v)}" for m, v in per_metric.items())
                     lines.append(f"  {key:16s} {group:16s} {sec:>4s}s  {cells}")
