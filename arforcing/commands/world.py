@@ -47,6 +47,18 @@ def register(subparsers) -> None:
     show.add_argument("--out", type=Path, default=None, help="PNG path (default ROOT/world/show_<dataset>_<traj>.png)")
     show.set_defaults(func=_show)
 
+    mw = sub.add_parser("miniworld", help="optional: write a MiniWorld dataset in the same format "
+                                          "(needs `pip install 'arforcing[miniworld]'` and EGL)")
+    mw.add_argument("--out", type=Path, required=True, help="dataset root ROOT")
+    mw.add_argument("--env", default="MiniWorld-FourRooms-v0", help="MiniWorld gymnasium id")
+    mw.add_argument("--trajectories", type=int, default=10)
+    mw.add_argument("--frames", type=int, default=60)
+    mw.add_argument("--size", type=int, default=48, help="frame height; frames are 4:3")
+    mw.add_argument("--spacing", type=float, default=0.25, help="step length per frame = metric_waypoint_spacing")
+    mw.add_argument("--seed", type=int, default=0)
+    mw.add_argument("--no-progress", action="store_true")
+    mw.set_defaults(func=_miniworld)
+
 
 def _generate(args: argparse.Namespace) -> int:
     from arforcing.world.generate import GenerateConfig, generate
@@ -72,4 +84,19 @@ def _show(args: argparse.Namespace) -> int:
 
     out = show(args.root, args.dataset, args.traj, args.out, n_frames=args.frames)
     print(f"wrote {out}")
+    return 0
+
+
+def _miniworld(args: argparse.Namespace) -> int:
+    from arforcing.cli import CLIError
+    from arforcing.world.miniworld_backend import generate_miniworld
+
+    try:
+        info = generate_miniworld(args.out, args.env, trajectories=args.trajectories, frames=args.frames,
+                                  size=args.size, seed=args.seed, spacing=args.spacing,
+                                  progress=not args.no_progress)
+    except ImportError as err:
+        raise CLIError(str(err)) from None
+    print(f"wrote {info['trajectories']} trajectories of {info['frames']} frames as dataset "
+          f"{info['dataset']!r} to {args.out}")
     return 0

@@ -81,7 +81,8 @@ def show(root: str | Path, dataset: str, traj: str | int | None = None, out: str
                     arrowprops=dict(arrowstyle="->", color="black", lw=1))
         ax.text(x, y, str(k), fontsize=7, color="black")
     ax.set_aspect("equal")
-    ax.set_title(f"{dataset} / {name}: {tr.n_frames} frames, {np.sum(np.linalg.norm(np.diff(tr.position, axis=0), axis=1)):.1f} m")
+    length = float(np.sum(np.linalg.norm(np.diff(tr.position, axis=0), axis=1)))
+    ax.set_title(f"{dataset} / {name}\n{tr.n_frames} frames, {length:.1f} m driven", fontsize=10)
     ax.legend(loc="upper right", fontsize=7)
     for k, (i, frame) in enumerate(zip(idx, frames)):
         a = fig.add_subplot(grid_spec[k // cols, 2 + k % cols])

@@ -22,13 +22,12 @@ from __future__ import annotations
 import json
 import zlib
 from pathlib import Path
-from typing import NamedTuple
 
 import numpy as np
 
-from arforcing.data.actions import unnormalize_xy
 from arforcing.data.registry import DatasetSpec
-from arforcing.world.drive import Driver, RoutePlanner, wrap
+from arforcing.world.control import Simulator, StepResult, goal_reached  # noqa: F401 (re-exported)
+from arforcing.world.drive import Driver, RoutePlanner
 from arforcing.world.layout import Layout, generate_layout
 from arforcing.world.presets import EnvSpec, get_env
 from arforcing.world.render import Camera, Renderer
@@ -73,22 +72,7 @@ def make_renderer(env: EnvSpec, layout: Layout, textures: TextureSet, size: int,
     return Renderer(layout.grid, textures, cam, env.lighting, cell_size=layout.cell_size, wall_height=env.wall_height)
 
 
-def goal_reached(pose, goal, pos_tol: float = 0.5, yaw_tol: float = np.pi / 6) -> bool:
-    """True if `pose` is within `pos_tol` metres and `yaw_tol` radians (wrapped) of `goal`."""
-    pose, goal = np.asarray(pose, np.float64), np.asarray(goal, np.float64)
-    close = float(np.hypot(*(pose[:2] - goal[:2]))) <= pos_tol
-    return bool(close and abs(float(wrap(pose[2] - goal[2]))) <= yaw_tol)
-
-
-class StepResult(NamedTuple):
-    """What `World.step` returns; unpacks as `frame, pose, collided = world.step(action)`."""
-
-    frame: np.ndarray  # uint8 (H, W, 3)
-    pose: np.ndarray  # [x, y, yaw]
-    collided: bool
-
-
-class World:
+class World(Simulator):
     """One environment map with a camera and a robot. See the module docstring."""
 
     def __init__(self, env: str | EnvSpec = "world_office", *, seed: int = 0, layout_index: int = 0,
@@ -126,10 +110,6 @@ class World:
     # ------------------------------------------------------------------------------ queries
 
     @property
-    def spacing(self) -> float:
-        return self.spec.metric_waypoint_spacing
-
-    @property
     def planner(self) -> RoutePlanner:
         if self._planner is None:
             self._planner = RoutePlanner(self.layout, self.radius)
@@ -140,78 +120,17 @@ class World:
         x, y, yaw = (float(v) for v in pose)
         return self.renderer.render(x, y, yaw)
 
-    def is_free(self, pose) -> bool:
-        return bool(self.layout.clearance(np.asarray(pose, np.float64)[None, :2])[0] >= self.radius)
+    def fits(self, points: np.ndarray) -> np.ndarray:
+        """(N,) bool: the robot's disc at each (N, 2) position keeps `radius` from every wall."""
+        return self.layout.clearance(points) >= self.radius
 
-    goal_reached = staticmethod(goal_reached)
+    def random_pose(self, rng: np.random.Generator) -> np.ndarray:
+        pts = self.planner.points[self.planner.clearance >= self.radius + 0.3]
+        xy = pts[rng.integers(len(pts))] + rng.uniform(-0.1, 0.1, 2)
+        return np.array([xy[0], xy[1], rng.uniform(-np.pi, np.pi)])
 
-    # ------------------------------------------------------------------------------ control
-
-    def reset(self, seed: int | None = None, start_pose=None) -> tuple[np.ndarray, np.ndarray]:
-        """Place the robot at `start_pose` or at a random free pose -> (frame, pose)."""
-        if start_pose is not None:
-            pose = np.asarray(start_pose, np.float64).reshape(3).copy()
-            if not self.is_free(pose):
-                raise ValueError(f"start pose {pose.tolist()} is within {self.radius} m of a wall")
-        else:
-            rng = self._rng if seed is None else np.random.default_rng([int(seed), env_key(self.env), 6])
-            pts = self.planner.points[self.planner.clearance >= self.radius + 0.3]
-            xy = pts[rng.integers(len(pts))] + rng.uniform(-0.1, 0.1, 2)
-            pose = np.array([xy[0], xy[1], rng.uniform(-np.pi, np.pi)])
-        pose[2] = float(wrap(pose[2]))
-        self.pose = pose
-        return self.render(pose), pose.copy()
-
-    def action_to_motion(self, action, normalized: bool = False) -> np.ndarray:
-        """Action -> [dx, dy, dyaw] in metres/radians in the robot's current frame."""
-        a = np.asarray(action, np.float64).reshape(3)
-        xy = unnormalize_xy(a[:2], self.spec.action_min, self.spec.action_max) if normalized else a[:2]
-        return np.array([xy[0] * self.spacing, xy[1] * self.spacing, a[2]])
-
-    def relative_action(self, pose_from, pose_to, normalized: bool = False) -> np.ndarray:
-        """The action that moves `pose_from` to `pose_to` (inverse of `step` without collisions)."""
-        a, b = np.asarray(pose_from, np.float64), np.asarray(pose_to, np.float64)
-        c, s = np.cos(a[2]), np.sin(a[2])
-        d = b[:2] - a[:2]
-        xy = np.array([d[0] * c + d[1] * s, -d[0] * s + d[1] * c]) / self.spacing
-        if normalized:
-            lo, hi = np.asarray(self.spec.action_min), np.asarray(self.spec.action_max)
-            xy = (xy - lo) / (hi - lo) * 2 - 1
-        return np.array([xy[0], xy[1], float(wrap(b[2] - a[2]))])
-
-    def step(self, action, normalized: bool = False) -> StepResult:
-        """Apply one action (see module docstring) -> StepResult(frame, pose, collided)."""
-        m = self.action_to_motion(action, normalized)
-        x, y, yaw = self.pose
-        c, s = np.cos(yaw), np.sin(yaw)
-        start = np.array([x, y])
-        target = start + np.array([m[0] * c - m[1] * s, m[0] * s + m[1] * c])
-        end, collided = self._sweep(start, target)
-        self.pose = np.array([end[0], end[1], float(wrap(yaw + m[2]))])
-        return StepResult(self.render(self.pose), self.pose.copy(), collided)
-
-    def _sweep(self, start: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, bool]:
-        """Move the disc from `start` towards `target`; stop before the first contact."""
-        length = float(np.hypot(*(target - start)))
-        if length == 0.0:
-            return start, False
-        n = max(2, int(np.ceil(length / 0.02)) + 1)
-        f = np.linspace(0.0, 1.0, n)
-        samples = start[None] + f[:, None] * (target - start)[None]
-        ok = self.layout.clearance(samples) >= self.radius
-        if ok.all():
-            return target, False
-        bad = int(np.argmin(ok))  # first sample in contact
-        lo, hi = (f[bad - 1] if bad > 0 else 0.0), f[bad]
-        if bad == 0:
-            return start, True  # already in contact (only possible from a forced pose)
-        for _ in range(12):  # bisection: the last safe point to ~1 mm
-            mid = (lo + hi) / 2
-            if self.layout.clearance((start + mid * (target - start))[None])[0] >= self.radius:
-                lo = mid
-            else:
-                hi = mid
-        return start + lo * (target - start), True
+    def reset_rng(self, seed: int | None) -> np.random.Generator:
+        return self._rng if seed is None else np.random.default_rng([int(seed), env_key(self.env), 6])
 
     # ------------------------------------------------------------------------------ episodes
 
