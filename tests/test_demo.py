@@ -116,6 +116,32 @@ def test_profile_overrides_and_validation():
     assert {a.name for a in full.arms_for_seed(0)} > {a.name for a in full.arms_for_seed(1)} == {"parallel", "ar_L8"}
 
 
+def test_run_configs_match_compute():
+    from arforcing.demo.training import extra_forwards_per_step, run_config
+
+    p = get_profile("full", ["train.trainer_overrides=[optim.grad_clip=2.5]"])
+    common = dict(seed=1, root=Path("/data"), latents=Path("/lat"), tokenizer_path="", latent_shape=(3, 32),
+                  train_envs=["world_office"], init_path="/runs/pretrain_s1")
+    pre = run_config(p, arm=None, **common)
+    assert (pre.objective.name, pre.init.kind, pre.train.max_steps) == ("parallel", "scratch", p.train.pretrain_steps)
+    assert pre.optim.grad_clip == 2.5 and pre.model.input_size == 32 and pre.model.in_channels == 3
+    frames = p.train.batch_size * p.train.goals_per_obs
+    for arm in p.arms:
+        cfg = run_config(p, arm=arm, **common)
+        per_step = cfg.train.batch_size * (cfg.objective.len_traj_pred if arm.objective == "ar_forcing"
+                                           else cfg.data.goals_per_obs)
+        assert per_step == frames, arm.name  # every arm supervises the same frames per optimizer step
+        assert cfg.optim.grad_clip == 2.5 and cfg.train.seed == 1
+        if arm.init == "scratch":
+            assert cfg.init.kind == "scratch" and cfg.train.max_steps == p.train.pretrain_steps + p.train.fork_steps
+        else:
+            assert (cfg.init.kind, cfg.init.path, cfg.train.max_steps) == ("ours", "/runs/pretrain_s1", p.train.fork_steps)
+        assert cfg.model.context_noise_embed == (arm.context_noise_max_t > 0)
+    assert extra_forwards_per_step(p, p.arm("ar_L8")) == 0
+    assert extra_forwards_per_step(p, p.arm("ar_L8_capped")) == (frames // 8) * 7
+    assert extra_forwards_per_step(p, p.arm("ar_L8_sampler")) == (frames // 8) * 7 * 4
+
+
 def test_stage_markers_skip_and_invalidate(tmp_path):
     calls = []
 

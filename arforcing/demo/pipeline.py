@@ -249,9 +249,25 @@ class Demo:
             groups.update({e: [e] for e in self.heldout_envs})
         summary = build_summary(runs, groups, reference="parallel", seed=0, n_boot=self.p.eval.n_boot,
                                 extra={"profile": profile_dict(self.p), "arms": self._arms_block(trained),
-                                       "timing": runner.timing()})
+                                       "timing": runner.timing(), "notes": self._notes()})
         atomic_write_json(self.out / "summary.json", summary)
         return {"runs": len(runs)}, [self.out / "summary.json"]
+
+    def _notes(self) -> list[str]:
+        """What a reader of the numbers must know about how they were made."""
+        p, notes = self.p, []
+        trained_s = max(abs(p.train.min_goal), abs(p.train.max_goal)) / 4
+        beyond = [h for h in p.eval.horizons_s if h > trained_s]
+        if "time" in p.eval.modes and beyond:
+            notes.append(f"time mode at {', '.join(f'{h:g}' for h in beyond)} s is beyond the parallel training "
+                         f"offsets (|goal| <= {trained_s:g} s = train.max_goal frames at 4 fps): extrapolation")
+        if self.heldout_envs and p.eval.heldout:
+            notes.append(f"held-out {', '.join(self.heldout_envs)}: no training split, so no mean_frame baseline "
+                         "there (copy_last only)")
+        notes.append(f"{p.eval.samples} observations per environment and mode, {p.eval.plan_samples} planning "
+                     f"samples and {p.eval.closed_loop_episodes} closed-loop episode(s) per environment and horizon "
+                     f"per seed; {p.seeds} seed(s)")
+        return notes
 
     def _arms_block(self, trained: dict) -> dict:
         out: dict = {}

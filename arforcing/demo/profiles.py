@@ -79,6 +79,9 @@ class TrainSpec:
     fork_steps: int = 200  # optimizer steps of every forked arm (equal across arms)
     checkpoint_every: int = 100
     num_threads: int = 1  # the 2-core VM delivers about one core of throughput: 2 threads oversubscribe it
+    # `section.field=value` overrides of the trainer config of every run (pretraining and arms), so
+    # a recipe that needs a trainer option this profile has no field for drops in unchanged
+    trainer_overrides: tuple[str, ...] = ()
 
     @property
     def frames_per_step(self) -> int:
@@ -210,13 +213,13 @@ FULL = DemoProfile(
     world=WorldSpec(preset="quick", trajectories=80, frames=100, size=48),
     tokenizer=TokenizerSpec(image_size=32),
     model=ModelSpec(name="CDiT-S/4"),
-    train=TrainSpec(pretrain_steps=1200, fork_steps=400),
+    train=TrainSpec(pretrain_steps=600, fork_steps=200),
     arms=CORE_ARMS + FULL_EXTRA_ARMS,
     eval=EvalSpec(samples=16, batch_size=8, plan_horizons_s=(2, 4, 8), plan_samples=6, closed_loop_goals_s=(2, 4),
                   closed_loop_episodes=4, eval_fork_point=True),
     seeds=3,
     extra_seeds=1,
-    budget_s={"world": 240, "tokenizer": 1, "latents": 60, "pretrain": 2400, "arms": 2700, "eval": 1500, "report": 60},
+    budget_s={"world": 200, "tokenizer": 1, "latents": 60, "pretrain": 1800, "arms": 3300, "eval": 1500, "report": 60},
 )
 
 PROFILES: dict[str, DemoProfile] = {p.name: p for p in (MINI, QUICK, FULL)}

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from arforcing.config import Config, config_from_dict, dump_config
+from arforcing.config import Config, apply_overrides, config_from_dict, dump_config
 from arforcing.demo.profiles import ArmSpec, DemoProfile, ar_batch_size
 from arforcing.utils.io import atomic_write_text
 
@@ -86,7 +86,8 @@ def run_config(p: DemoProfile, *, arm: ArmSpec | None, seed: int, root: Path, la
         "checkpoint": {"every": min(t.checkpoint_every, steps), "keep_every": 0},
         "log": {"tensorboard": False, "progress": progress},
     }
-    return config_from_dict(data, source=f"demo profile {p.name!r}, run {arm.name if arm else 'pretrain'}")
+    source = f"demo profile {p.name!r}, run {arm.name if arm else 'pretrain'}"
+    return apply_overrides(config_from_dict(data, source=source), list(t.trainer_overrides), source=source)
 
 
 def extra_forwards_per_step(p: DemoProfile, arm: ArmSpec | None) -> int:
