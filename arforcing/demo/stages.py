@@ -7,7 +7,9 @@ is skipped only if its marker exists, the input digest matches and every recorde
 exists; otherwise it runs again (and the components' own resumability -- trainer checkpoints,
 evaluation shards, latent cache flags -- makes a half-done stage continue where it stopped).
 
-Progress: every stage prints a header with its budget and an ETA for the whole run, computed
+Timing: wall time and process CPU time per stage (on a machine shared with other jobs the CPU
+time is the less load-dependent number; with one intra-op thread it is what the stage takes on an
+idle core). Progress: every stage prints a header with its budget and an ETA for the whole run, computed
 from the remaining stages' budgets scaled by how fast the finished stages ran against theirs.
 """
 
@@ -43,6 +45,7 @@ class StageRecord:
     elapsed_s: float  # wall time of the run that completed it (recorded in the marker)
     this_run_s: float  # wall time spent in this invocation (0 when skipped)
     budget_s: float
+    cpu_s: float  # process CPU time of the run that completed it (all threads; ~wall on an idle core)
     result: dict = field(default_factory=dict)
 
 
@@ -103,14 +106,14 @@ class StageRunner:
         marker = self.read_marker(name, inputs)
         if marker is not None:
             self.records[name] = StageRecord(name, plan.group, "skipped", float(marker["elapsed_s"]), 0.0,
-                                             plan.budget_s, marker.get("result", {}))
+                                             plan.budget_s, float(marker.get("cpu_s", 0.0)), marker.get("result", {}))
             self.log(f"[{k}/{len(self.order)}] {name}: done already ({_fmt_s(marker['elapsed_s'])} when it ran); skipped")
             return marker.get("result", {})
         self.log(f"[{k}/{len(self.order)}] {name}: running (budget {_fmt_s(plan.budget_s)}; "
                  f"ETA for the rest of the demo {self._eta(name)})")
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         result, outputs = fn()
-        elapsed = time.perf_counter() - t0
+        elapsed, cpu = time.perf_counter() - t0, time.process_time() - c0
         rel = []
         for p in outputs:
             p = Path(p)
@@ -119,25 +122,28 @@ class StageRunner:
             rel.append(str(p.relative_to(self.out)) if p.is_absolute() and p.is_relative_to(self.out) else str(p))
         atomic_write_json(self.marker_path(name), {
             "format": MARKER_FORMAT, "name": name, "group": plan.group, "inputs": section_digest(inputs),
-            "outputs": rel, "result": result, "elapsed_s": round(elapsed, 3), "budget_s": plan.budget_s,
+            "outputs": rel, "result": result, "elapsed_s": round(elapsed, 3), "cpu_s": round(cpu, 3),
+            "budget_s": plan.budget_s,
             "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         })
-        self.records[name] = StageRecord(name, plan.group, "ran", elapsed, elapsed, plan.budget_s, result)
+        self.records[name] = StageRecord(name, plan.group, "ran", elapsed, elapsed, plan.budget_s, cpu, result)
         over = f"; OVER its budget of {_fmt_s(plan.budget_s)}" if elapsed > 1.25 * plan.budget_s + 5 else ""
-        self.log(f"[{k}/{len(self.order)}] {name}: finished in {_fmt_s(elapsed)}{over}")
+        self.log(f"[{k}/{len(self.order)}] {name}: finished in {_fmt_s(elapsed)} (CPU {_fmt_s(cpu)}){over}")
         return result
 
     def timing(self) -> dict:
         """Per stage and per budget group: measured vs budget seconds (for summary.json)."""
         stages = {n: {"group": r.group, "status": r.status, "elapsed_s": round(r.elapsed_s, 2),
-                      "this_run_s": round(r.this_run_s, 2), "budget_s": r.budget_s}
+                      "cpu_s": round(r.cpu_s, 2), "this_run_s": round(r.this_run_s, 2), "budget_s": r.budget_s}
                   for n, r in self.records.items()}
         groups: dict[str, dict] = {}
         for r in self.records.values():
-            g = groups.setdefault(r.group, {"elapsed_s": 0.0, "budget_s": 0.0})
+            g = groups.setdefault(r.group, {"elapsed_s": 0.0, "cpu_s": 0.0, "budget_s": 0.0})
             g["elapsed_s"] = round(g["elapsed_s"] + r.elapsed_s, 2)
+            g["cpu_s"] = round(g["cpu_s"] + r.cpu_s, 2)
             g["budget_s"] = round(g["budget_s"] + r.budget_s, 2)
         total = sum(r.elapsed_s for r in self.records.values())
         return {"stages": stages, "groups": groups, "total_elapsed_s": round(total, 2),
+                "total_cpu_s": round(sum(r.cpu_s for r in self.records.values()), 2),
                 "total_budget_s": round(sum(p.budget_s for p in self.plans.values()), 2),
                 "this_invocation_s": round(time.perf_counter() - self.started, 2)}

@@ -110,7 +110,9 @@ def format_summary(summary: dict, metrics: Sequence[str] = TABLE_METRICS, groups
             out.append(f"{kind.replace('_', '-')}:\n" + "\n".join(lines))
     timing = summary.get("timing", {})
     if timing:
-        parts = [f"{g} {v['elapsed_s']:.0f}/{v['budget_s']:.0f}s" for g, v in timing.get("groups", {}).items()]
-        out.append(f"time per stage group (measured/budget): {', '.join(parts)}; total "
-                   f"{timing.get('total_elapsed_s', 0):.0f}s of {timing.get('total_budget_s', 0):.0f}s budget")
+        parts = [f"{g} {v['elapsed_s']:.0f}/{v.get('cpu_s', 0):.0f}/{v['budget_s']:.0f}"
+                 for g, v in timing.get("groups", {}).items()]
+        out.append(f"seconds per stage group (wall/CPU/budget): {', '.join(parts)}; total wall "
+                   f"{timing.get('total_elapsed_s', 0):.0f} s, CPU {timing.get('total_cpu_s', 0):.0f} s, budget "
+                   f"{timing.get('total_budget_s', 0):.0f} s")
     return "\n\n".join(out)
