@@ -218,6 +218,11 @@ def test_mini_demo_end_to_end_and_resume(tmp_path, capsys):
     assert second.err.count("skipped") == len(markers) == len(timing)
     assert {p.name: p.read_text() for p in (out / "stages").glob("*.json")} == markers
     assert (out / "runs" / "ar_L2_s0" / "metrics.jsonl").read_text() == metrics_before
+    # a lost world marker: the datasets on disk are checked and reused, nothing downstream re-runs
+    (out / "stages" / "world.json").unlink()
+    assert main(["demo", "--out", str(out), "--profile", "mini", "--no-progress"]) == 0
+    third = capsys.readouterr()
+    assert "already holds these datasets" in third.err and third.err.count("skipped") == len(markers) - 1
     # a different profile in the same directory is refused
     assert main(["demo", "--out", str(out), "--profile", "mini", "--set", "train.lr=1e-3", "--no-progress"]) == 2
     assert "different demo profile" in capsys.readouterr().err

@@ -132,8 +132,8 @@ class Demo:
         if problems:
             raise ValueError(f"{self.root}: the generated datasets fail `data check`:\n" + "\n".join(problems))
         envs = {k: {f: v[f] for f in ("role", "train", "test", "eval_entries")} for k, v in manifest["envs"].items()}
-        return ({"reused": reused, "envs": envs, "eval_horizon": manifest["eval_horizon"], "size": manifest["size"]},
-                [manifest_file])
+        # (whether the datasets were reused is logged, not returned: later stages' inputs must not change)
+        return {"envs": envs, "eval_horizon": manifest["eval_horizon"], "size": manifest["size"]}, [manifest_file]
 
     def tokenizer(self):
         from arforcing.tokenizers import get_tokenizer
