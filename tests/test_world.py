@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from arforcing.data.actions import step_actions
-from arforcing.world.drive import Driver, RoutePlanner, wrap
+from arforcing.world.drive import Driver, wrap
 from arforcing.world.layout import STYLES, LayoutConfig, generate_layout
 from arforcing.world.presets import ENVIRONMENTS, HELDOUT_ENVS, TRAIN_ENVS, get_env
 from arforcing.world.render import Camera, Lighting, Renderer
@@ -113,6 +113,8 @@ def test_clearance_is_exact_distance_to_nearest_wall():
     gy = np.maximum(np.abs(solid[None, :, 0] + 0.5 - pts[:, 1:]) - 0.5, 0)
     brute = np.minimum(np.hypot(gx, gy).min(axis=1), 2.0)
     np.testing.assert_allclose(lay.clearance(pts), brute, atol=1e-12)
+    far = np.array([[-30.0, 5.0], [5.0, 99.0], [16.4, 16.4], [-0.2, -0.2]])  # outside the map: in a wall
+    np.testing.assert_array_equal(lay.clearance(far, reach=4), 0.0)
 
 
 # ------------------------------------------------------------------------------------- driver

@@ -75,9 +75,10 @@ class Layout:
             raise ValueError(f"clearance reach must be in 1..{_PAD - 1} cells, got {reach}")
         pts = np.atleast_2d(np.asarray(points, np.float64)) / self.cell_size
         rows, cols = self.grid.shape
-        # Points are clamped into the padded area; any point outside the map is in a wall anyway.
-        x = np.minimum(np.maximum(pts[:, :1], -1.0), cols + 1.0)
-        y = np.minimum(np.maximum(pts[:, 1:], -1.0), rows + 1.0)
+        # Points are clamped to half a cell around the map (the padding is solid, so a point
+        # outside the map gets 0 either way) to keep every index inside the padded array.
+        x = np.minimum(np.maximum(pts[:, :1], -0.5), cols + 0.5)
+        y = np.minimum(np.maximum(pts[:, 1:], -0.5), rows + 0.5)
         ox, oy = _offsets(reach)
         cx, cy = np.floor(x).astype(np.int64) + ox, np.floor(y).astype(np.int64) + oy  # (N, K)
         solid = self._solid_padded[cy + _PAD, cx + _PAD]
