@@ -348,3 +348,14 @@ def test_init_from_an_nwm_checkpoint_uses_its_ema_for_model_and_ema(tmp_path):
         extra = [k for k in state[part] if k.startswith("context_noise_embedder.")]
         assert extra and all(torch.equal(state[part][k], model.state_dict()[k]) for k in extra)
     model.load_state_dict(state["model"])  # strict: every key present
+
+
+def test_rank_streams_are_seeded_seed_times_world_plus_rank(tmp_path):
+    from arforcing.training.distributed import DistEnv
+
+    cfg = toy_config("parallel", train__seed=3)
+    trainer = make_toy_run(tmp_path, cfg)
+    trainer.setup(DistEnv(rank=1, world_size=2, local_rank=1, device=torch.device("cpu"), mode="none"))
+    assert torch.equal(trainer.generators["rank"].get_state(), torch.Generator().manual_seed(3 * 2 + 1).get_state())
+    assert torch.equal(trainer.generators["shared"].get_state(), torch.Generator().manual_seed(3).get_state())
+    assert trainer.batches.rank == 1 and trainer.batches.world_size == 2
