@@ -168,8 +168,8 @@ class ARForcingObjective(Objective):
                   context is never a high-noise blur
       sampler     a `sampler_steps`-step DDIM sample (eta 0) from fresh noise: what inference feeds
     then optionally `pixel_roundtrip` (decode -> clip to [-1,1] -> encode, as NWM's evaluation) and
-    `context_noise_max_t` > 0 (noise the generated frame to t_c ~ U{0..max}; the model receives each
-    context frame's level, 0 for ground truth, through `context_noise_kwarg`).
+    `context_noise_max_t` > 0 (noise the generated frame to t_c ~ U{0..max}, 0 = left clean; the model
+    receives each context frame's level, 0 for ground truth, through `context_noise_kwarg`).
     """
 
     name = "ar_forcing"
@@ -219,7 +219,8 @@ class ARForcingObjective(Objective):
             new = self._context_frame(model, diffusion, pred_xstart, x0, t, noise, kwargs, ctx)
             if noisy_context:
                 t_c = ctx.randint(self.cfg.context_noise_max_t + 1, B)
-                new = diffusion.q_sample(new, t_c, noise=ctx.randn(new.shape))
+                noised = diffusion.q_sample(new, t_c, noise=ctx.randn(new.shape))
+                new = torch.where((t_c > 0).view(-1, 1, 1, 1), noised, new)  # level 0 = clean, as ground truth
                 levels = torch.cat([levels[:, 1:], t_c[:, None]], dim=1)
             # stop-gradient: the next step sees this frame as a fixed observation
             context = torch.cat([context[:, 1:], new.detach().to(context.dtype)[:, None]], dim=1)
