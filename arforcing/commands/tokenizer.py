@@ -37,15 +37,16 @@ def register(subparsers) -> None:
     tr.add_argument("--batch-size", type=int, default=16)
     tr.add_argument("--lr", type=float, default=1e-3)
     tr.add_argument("--seed", type=int, default=0)
-    tr.add_argument("--channels", type=_int_list, default=(32, 64, 128),
-                    help="block_out_channels; downsampling = 2**(levels-1) (default 32,64,128: x4)")
+    tr.add_argument("--channels", type=_int_list, default=(16, 32, 64),
+                    help="block_out_channels; downsampling = 2**(levels-1) (default 16,32,64: x4)")
     tr.add_argument("--latent-channels", type=int, default=4)
     tr.add_argument("--layers-per-block", type=int, default=1)
-    tr.add_argument("--norm-groups", type=int, default=16)
+    tr.add_argument("--norm-groups", type=int, default=8, help="GroupNorm groups (must divide every channel count)")
     tr.add_argument("--kl-weight", type=float, default=1e-4)
     tr.add_argument("--l1-weight", type=float, default=1.0)
     tr.add_argument("--mse-weight", type=float, default=1.0)
-    tr.add_argument("--edge-weight", type=float, default=0.0, help="L1 on image gradients (cheap perceptual term)")
+    tr.add_argument("--edge-weight", type=float, default=0.5,
+                    help="L1 on image gradients, a cheap perceptual term (measured +0.17 dB PSNR at 500 steps)")
     tr.add_argument("--max-frames", type=int, default=20000, help="training frames kept in memory (seeded subset)")
     tr.add_argument("--heldout-frames", type=int, default=512, help="held-out frames for the PSNR (test split)")
     tr.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")

@@ -31,13 +31,14 @@ class LearnedVAEConfig:
     """Architecture of the small VAE. Downsampling factor = 2 ** (len(block_out_channels) - 1).
 
     The cost on CPU is dominated by the full-resolution layers (the first channel count), the
-    parameter count by the last ones.
+    parameter count by the last ones. The default trains at ~1 s/step (batch 16, 32 px) on a
+    loaded 2-core CPU, ~3-4x faster than (32, 64, 128); see benchmarks/RESULTS.md.
     """
 
-    block_out_channels: tuple[int, ...] = (32, 64, 128)
+    block_out_channels: tuple[int, ...] = (16, 32, 64)  # 0.65 M parameters, x4 downsampling
     layers_per_block: int = 1
     latent_channels: int = 4
-    norm_num_groups: int = 16
+    norm_num_groups: int = 8
     mid_attention: bool = False
 
     def __post_init__(self):
