@@ -9,6 +9,7 @@ order), so NWM checkpoints load with `strict=True`:
     blocks: self-attention over target tokens, cross-attention target -> context, MLP,
             all adaLN-Zero modulated by c; context tokens are modulated but never updated
     out            = unpatchify(final_layer(tokens, c))                  (B, C_out, H, W)
+    x0_residual:     out[:, :C] += x_cond[:, -1]  (x0 relative to the last context frame; ours)
 
 Efficiency: the context embedding (patchify, position embedding and the parameter-free
 LayerNorm every block applies to it) depends only on `x_cond`, so `embed_context` computes it
@@ -32,7 +33,7 @@ from arforcing.models.layers import CDiTBlock, FinalLayer
 
 @dataclass(frozen=True)
 class CDiTConfig:
-    """Constructor arguments of `CDiT` (NWM's defaults; `context_noise_embed` is ours)."""
+    """Constructor arguments of `CDiT` (NWM's defaults; `context_noise_embed` and `x0_residual` are ours)."""
 
     input_size: int = 32
     context_size: int = 2
@@ -44,6 +45,7 @@ class CDiTConfig:
     mlp_ratio: float = 4.0
     learn_sigma: bool = True
     context_noise_embed: bool = False
+    x0_residual: bool = False
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -77,6 +79,11 @@ class CDiT(nn.Module):
             embedding added to each frame's context tokens (before the LayerNorm). Its output
             layer is zero-initialised, so at init the function equals NWM's; when False the
             state_dict is exactly NWM's.
+        x0_residual: the first C output channels are a residual on the last context frame:
+            `out[:, :C] = last_frame + net(...)`. Adds no parameters (the state_dict is unchanged);
+            with adaLN-Zero a fresh model predicts exactly the last context frame, i.e. it starts
+            as the copy-last baseline. Meaningful only as an x0 prediction (diffusion
+            parameterization "x0"); the trainer refuses it with eps/v.
         generator: draw the initialisation from this generator (the global RNG is left
             untouched). Without it the global RNG is used in NWM's order, so
             `torch.manual_seed(s); CDiT(...)` reproduces NWM's initial weights exactly.
@@ -84,11 +91,11 @@ class CDiT(nn.Module):
 
     def __init__(self, input_size: int = 32, context_size: int = 2, patch_size: int = 2, in_channels: int = 4,
                  hidden_size: int = 1152, depth: int = 28, num_heads: int = 16, mlp_ratio: float = 4.0,
-                 learn_sigma: bool = True, context_noise_embed: bool = False,
+                 learn_sigma: bool = True, context_noise_embed: bool = False, x0_residual: bool = False,
                  generator: torch.Generator | None = None):
         super().__init__()
         self.config = CDiTConfig(input_size, context_size, patch_size, in_channels, hidden_size, depth,
-                                 num_heads, mlp_ratio, learn_sigma, context_noise_embed)
+                                 num_heads, mlp_ratio, learn_sigma, context_noise_embed, x0_residual)
         if context_size < 1:
             raise ValueError(f"context_size must be >= 1, got {context_size}")
         self.context_size = context_size
@@ -98,6 +105,7 @@ class CDiT(nn.Module):
         self.hidden_size = hidden_size
         self.num_heads = num_heads
         self.learn_sigma = learn_sigma
+        self.x0_residual = x0_residual
 
         # Default layer inits draw from the global RNG; with an explicit generator every one of
         # those values is overwritten below, so shield the caller's global RNG from them.
@@ -194,15 +202,19 @@ class CDiT(nn.Module):
     # ------------------------------------------------------------------ forward
     def forward(self, x: torch.Tensor, t: torch.Tensor, y: torch.Tensor, x_cond: torch.Tensor | None = None,
                 rel_t: torch.Tensor | None = None, *, context_tokens: torch.Tensor | None = None,
-                context_noise_level: torch.Tensor | None = None) -> torch.Tensor:
-        """Predict noise (and variance values) for the target frame.
+                context_noise_level: torch.Tensor | None = None,
+                last_frame: torch.Tensor | None = None) -> torch.Tensor:
+        """Predict noise (or x0, per the diffusion's parameterization; and variance values) for the target frame.
 
         x: `(B, C, H, W)` noisy target latent; t: `(B,)`; y: `(B, 3)`; rel_t: `(B,)`;
         x_cond: `(B, K, C, H, W)` context latents, OR context_tokens: `embed_context(x_cond)`
         `(B or 1, K*N, D)` computed once and reused across denoising steps (pass exactly one;
         a batch of 1 is broadcast, e.g. to many planning candidates).
         context_noise_level: `(B, K)`, see `embed_context` (only together with x_cond).
-        Returns `(B, 2C, H, W)` (eps, variance values) if learn_sigma else `(B, C, H, W)`.
+        last_frame: `(B or 1, C, H, W)`, only with x0_residual: the frame the residual is added
+            to, needed with context_tokens (which no longer hold it); with x_cond it is
+            `x_cond[:, -1]` and must not be given.
+        Returns `(B, 2C, H, W)` (prediction, variance values) if learn_sigma else `(B, C, H, W)`.
         """
         if rel_t is None:
             raise ValueError("CDiT.forward needs rel_t (B,): the target frame offset / 128")
@@ -211,6 +223,7 @@ class CDiT(nn.Module):
         if x.ndim != 4 or x.shape[1] != self.in_channels:
             raise ValueError(f"expected x of shape (B, {self.in_channels}, H, W), got {tuple(x.shape)}")
         b = x.shape[0]
+        last_frame = self._residual_base(x, x_cond, last_frame)
         tokens = self.x_embedder(x) + self.pos_embed[self.context_size:]
         if context_tokens is None:
             context_tokens = self.embed_context(x_cond, context_noise_level)
@@ -227,7 +240,31 @@ class CDiT(nn.Module):
         c = self.embed_condition(t, y, rel_t)
         for block in self.blocks:
             tokens = block(tokens, c, context_tokens)
-        return self.unpatchify(self.final_layer(tokens, c))
+        out = self.unpatchify(self.final_layer(tokens, c))
+        if last_frame is None:
+            return out
+        c_in = self.in_channels
+        return torch.cat([out[:, :c_in] + last_frame.to(out.dtype), out[:, c_in:]], dim=1)
+
+    def _residual_base(self, x: torch.Tensor, x_cond: torch.Tensor | None,
+                       last_frame: torch.Tensor | None) -> torch.Tensor | None:
+        """The frame the x0 residual is added to (None without x0_residual), checked."""
+        if not self.x0_residual:
+            if last_frame is not None:
+                raise ValueError("last_frame given, but this CDiT was built with x0_residual=False")
+            return None
+        if x_cond is not None:
+            if last_frame is not None:
+                raise ValueError("CDiT.forward: last_frame is x_cond[:, -1]; pass it only with context_tokens")
+            return x_cond[:, -1]
+        if last_frame is None:
+            raise ValueError("CDiT.forward with x0_residual=True and context_tokens needs last_frame (B, C, H, W): "
+                             "the last context frame, x_cond[:, -1], that the x0 residual is added to")
+        if last_frame.ndim != 4 or tuple(last_frame.shape[1:]) != tuple(x.shape[1:]) \
+                or last_frame.shape[0] not in (1, x.shape[0]):
+            raise ValueError(f"expected last_frame of shape ({x.shape[0]} or 1, {', '.join(map(str, x.shape[1:]))}), "
+                             f"got {tuple(last_frame.shape)}")
+        return last_frame
 
     def unpatchify(self, tokens: torch.Tensor) -> torch.Tensor:
         """`(B, N, p*p*C_out) -> (B, C_out, H, W)`; per token the values are ordered (p_row, p_col, C)."""

@@ -1,4 +1,4 @@
-"""Named CDiT sizes: NWM's four (XL/L/B/S, patch 2) plus two small ones for CPU work.
+"""Named CDiT sizes: NWM's four (XL/L/B/S, patch 2) plus three small ones for CPU work.
 
 `CDiT_models[name](**kwargs)` builds a model as NWM's registry does, e.g.
 `CDiT_models["CDiT-XL/2"](context_size=4, input_size=28, in_channels=4)`.
@@ -20,6 +20,9 @@ CDIT_SIZES: dict[str, dict] = {
     # (the size of the NWM reference fixture: 0.30M params at 8x8, 0.36M at 28x28).
     "CDiT-T/2": dict(depth=6, hidden_size=192, num_heads=3, patch_size=2),
     "CDiT-N/2": dict(depth=2, hidden_size=64, num_heads=4, patch_size=2),
+    # "mini", patch 8: the embedded world's CPU base model (docs/RESULTS.md, base-model recipe; 1.12M params
+    # at 32x32 pixels, 4 context frames, learn_sigma=False; meant for x0_residual=True).
+    "CDiT-M/8": dict(depth=2, hidden_size=128, num_heads=4, patch_size=8),
 }
 
 
