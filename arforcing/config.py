@@ -34,6 +34,8 @@ class ModelConfig:
     learn_sigma: bool = True
     # per-context-frame noise-level embedding (zero-initialised; needed by objective.context_noise_max_t)
     context_noise_embed: bool = False
+    # x0 = last context frame + network output (no parameters; needs diffusion.parameterization = x0)
+    x0_residual: bool = False
 
 
 @dataclass

@@ -69,9 +69,12 @@ def _model_dir_config(directory: Path, overrides: dict) -> Config:
         cfg.data.image_size = cdit.input_size * 8 if cdit.in_channels == 4 else cdit.input_size
         cfg.data.tokenizer = "sd-vae" if cdit.in_channels == 4 else "pixel"
         cfg.objective.name = "parallel"  # unknown training schedule: count it as no rollout training
+        if cdit.x0_residual:
+            cfg.diffusion.parameterization = "x0"  # the only parameterisation a residual model is trained with
     m = cfg.model
     m.input_size, m.context_size, m.in_channels = cdit.input_size, cdit.context_size, cdit.in_channels
     m.learn_sigma, m.context_noise_embed = cdit.learn_sigma, cdit.context_noise_embed
+    m.x0_residual = cdit.x0_residual
     for key, value in overrides.items():
         setattr(cfg.data, key, value)
     return cfg

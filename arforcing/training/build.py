@@ -12,9 +12,18 @@ from typing import Any
 import torch
 from safetensors.torch import load_file
 
-from arforcing.config import Config
+from arforcing.config import Config, ConfigError
 from arforcing.diffusion import create_diffusion
 from arforcing.models import CDiT_models
+
+
+def check_model_diffusion(cfg: Config) -> None:
+    """Model options that constrain the diffusion: a residual on the last frame is an x0 prediction."""
+    if cfg.model.x0_residual and cfg.diffusion.parameterization != "x0":
+        raise ConfigError(
+            f"model.x0_residual = true needs diffusion.parameterization = x0, got "
+            f"{cfg.diffusion.parameterization!r}: the residual is added to the last context frame, which is "
+            "only meaningful for an x0 prediction (not for eps or v)")
 
 
 def build_model(cfg: Config) -> torch.nn.Module:
@@ -22,14 +31,16 @@ def build_model(cfg: Config) -> torch.nn.Module:
     m = cfg.model
     if m.name not in CDiT_models:
         raise ValueError(f"model.name = {m.name!r}: expected one of {', '.join(sorted(CDiT_models))}")
+    check_model_diffusion(cfg)
     return CDiT_models[m.name](
         input_size=m.input_size, context_size=m.context_size, in_channels=m.in_channels,
-        learn_sigma=m.learn_sigma, context_noise_embed=m.context_noise_embed,
+        learn_sigma=m.learn_sigma, context_noise_embed=m.context_noise_embed, x0_residual=m.x0_residual,
         generator=torch.Generator().manual_seed(cfg.train.seed),
     )
 
 
 def build_diffusion(cfg: Config):
+    check_model_diffusion(cfg)
     d = cfg.diffusion
     return create_diffusion("", noise_schedule=d.noise_schedule, learn_sigma=cfg.model.learn_sigma,
                             diffusion_steps=d.diffusion_steps, parameterization=d.parameterization)
