@@ -12,7 +12,9 @@ appends it to the context and drops the oldest frame:
 B is any batch: samples, or samples x candidates for planning (`expand_candidates`). The
 model's context embedding (patchify + position embedding, `model.embed_context`) is computed
 once per generated frame and reused by all denoising steps when the model offers it; the
-context keys/values depend on the timestep and are recomputed inside the model.
+context keys/values depend on the timestep and are recomputed inside the model. A model built with
+`x0_residual` (x0 = last context frame + net) then also receives `last_frame = x_cond[:, -1]`, the
+one piece of the context the cached tokens no longer hold.
 
 Randomness comes only from `generator`: a torch.Generator shared by the batch, or a list of B
 generators (one per sample; then sample i's result does not depend on the rest of the batch).
@@ -82,6 +84,19 @@ def _context_embedder(model: Any) -> Callable[[torch.Tensor], torch.Tensor] | No
     return None
 
 
+def _x0_residual(model: Any) -> bool:
+    """Whether the model (or a wrapped `.module`) predicts x0 as a residual on the last context frame."""
+    target = model
+    for _ in range(3):
+        config = getattr(target, "config", None)
+        if config is not None and hasattr(config, "x0_residual"):
+            return bool(config.x0_residual)
+        target = getattr(target, "module", None)
+        if target is None:
+            break
+    return False
+
+
 def _as_rel_t(rel_t, batch: int, steps: int, device, dtype) -> torch.Tensor:
     """scalar | (N,) | (B, N) -> (B, N) tensor."""
     r = torch.as_tensor(rel_t, dtype=dtype, device=device)
@@ -140,6 +155,8 @@ def sample_frame(
     embed = _context_embedder(model)
     if embed is not None:
         kwargs = {"y": y, "rel_t": rel_t, "context_tokens": embed(x_cond)}
+        if _x0_residual(model):
+            kwargs["last_frame"] = x_cond[:, -1]
     else:
         kwargs = {"y": y, "x_cond": x_cond, "rel_t": rel_t}
     shape = (b, c, h, w)
