@@ -2,7 +2,7 @@
 
     arforcing eval visual --checkpoint DIR --data ROOT --dataset NAME [--mode time|rollout] [--fps 4|1]
         [--horizons 1,2,4,8,16] [--goals-per-obs 4] [--metrics psnr,ssim,lpips,dreamsim,fid]
-        [--sampler ddim --steps 10] [--seed S] [--baselines copy_last,mean_frame] --out DIR
+        [--sampler ddim --steps 10] [--clip-denoised] [--seed S] [--baselines copy_last,mean_frame] --out DIR
     arforcing eval compare A.json B.json --out C.json
 """
 
@@ -70,6 +70,8 @@ def _register_visual(sub) -> None:
                    help="rollout actions: training meaning (default) or NWM's public-eval deltas")
     v.add_argument("--context-update", choices=("latent", "pixel_roundtrip"), default="latent",
                    help="rollout context: sampled latent, or decode-clamp-encode as NWM's evaluation")
+    v.add_argument("--clip-denoised", action="store_true",
+                   help="clip the predicted x0 to [-1, 1] in every denoising step (default off, as NWM)")
     v.add_argument("--which", choices=("ema", "model"), default="ema", help="weights to evaluate")
     v.add_argument("--device", default="cpu")
     v.add_argument("--tokenizer", default=None, help="model dirs without a training config only")
@@ -115,7 +117,7 @@ def run_visual(args: argparse.Namespace) -> int:
     wm = load_world_model(args.checkpoint, which=args.which, device=args.device, tokenizer=args.tokenizer,
                           tokenizer_path=args.tokenizer_path, image_size=args.image_size)
     predictor = CheckpointPredictor(wm, sampler=args.sampler, steps=steps, context_update=args.context_update,
-                                    checkpoint=args.checkpoint, device=args.device)
+                                    checkpoint=args.checkpoint, device=args.device, clip_denoised=args.clip_denoised)
     result = run_visual_eval(predictor, cfg, args.out, command=_command_of(args), progress=not args.no_progress,
                              device=args.device)
     _print_summary(result)

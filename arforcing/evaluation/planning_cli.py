@@ -49,6 +49,8 @@ def add_common_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sampler", choices=("ddim", "ddpm"), default="ddim")
     p.add_argument("--steps", default="10", help="denoising steps per frame (NWM: ddpm 250)")
     p.add_argument("--context-update", choices=("latent", "pixel_roundtrip"), default="latent")
+    p.add_argument("--clip-denoised", action="store_true",
+                   help="clip the predicted x0 to [-1, 1] in every denoising step (default off, as NWM)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--split", default="test")
     p.add_argument("--splits", default=None, help="splits folder (NWM checkout layout); default ROOT/data_splits")
@@ -111,7 +113,8 @@ def setup_from_args(args: argparse.Namespace) -> tuple[CEMConfig, PlanPrior | No
     steps = int(args.steps) if str(args.steps).isdigit() else args.steps
     model = planning_model(args.checkpoint, which=args.which, device=args.device, sampler=args.sampler, steps=steps,
                            context_update=args.context_update, tokenizer=args.tokenizer,
-                           tokenizer_path=args.tokenizer_path, image_size=args.image_size)
+                           tokenizer_path=args.tokenizer_path, image_size=args.image_size,
+                           clip_denoised=args.clip_denoised)
     return cem, prior, model
 
 

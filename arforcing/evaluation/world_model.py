@@ -135,11 +135,17 @@ def load_world_model(path: str | Path, *, which: str = "ema", device: str | torc
 
 
 class CheckpointPredictor:
-    """`Predictor` over a `WorldModel`: encode context images, sample latents, decode to images."""
+    """`Predictor` over a `WorldModel`: encode context images, sample latents, decode to images.
+
+    clip_denoised: clip every x̂0 to [-1, 1] while sampling (off = NWM's evaluation; a cheap guard
+    for pixel-space x0 models).
+    """
 
     def __init__(self, wm: WorldModel, *, sampler: str = "ddim", steps: int | str | None = 10,
-                 context_update: str = "latent", checkpoint: str | Path | None = None, device="cpu"):
+                 context_update: str = "latent", checkpoint: str | Path | None = None, device="cpu",
+                 clip_denoised: bool = False):
         self.wm, self.sampler, self.steps, self.context_update = wm, sampler, steps, context_update
+        self.clip_denoised = clip_denoised
         self.checkpoint = str(checkpoint) if checkpoint is not None else str(wm.weights_file.parent)
         self.device = torch.device(device)
         self.image_size, self.context_size, self.len_traj_pred = wm.image_size, wm.context_size, wm.len_traj_pred
@@ -153,6 +159,7 @@ class CheckpointPredictor:
             "context_size": self.context_size, "len_traj_pred": self.len_traj_pred,
             "objective": cfg.objective.name, "parameterization": cfg.diffusion.parameterization,
             "sampler": self.sampler, "steps": self.steps, "context_update": self.context_update,
+            "clip_denoised": self.clip_denoised,
         }
 
     def _encode(self, x_cond: torch.Tensor, generators: list[torch.Generator]) -> torch.Tensor:
@@ -169,7 +176,8 @@ class CheckpointPredictor:
         from arforcing.rollout import predict_time
 
         lat = predict_time(self.wm.model, self.wm.diffusion, self._encode(x_cond, generators), y.to(self.device),
-                           rel_t.to(self.device), sampler=self.sampler, steps=self.steps, generator=generators)
+                           rel_t.to(self.device), sampler=self.sampler, steps=self.steps, generator=generators,
+                           clip_denoised=self.clip_denoised)
         return self._decode(lat)
 
     @torch.no_grad()
@@ -178,7 +186,8 @@ class CheckpointPredictor:
 
         lat = rollout(self.wm.model, self.wm.diffusion, self._encode(x_cond, generators), actions.to(self.device),
                       float(rel_t.reshape(-1)[0]), sampler=self.sampler, steps=self.steps, generator=generators,
-                      context_update=self.context_update, tokenizer=self.wm.tokenizer)
+                      context_update=self.context_update, tokenizer=self.wm.tokenizer,
+                      clip_denoised=self.clip_denoised)
         if keep is not None:
             lat = lat[:, list(keep)]
         b, n = lat.shape[:2]

@@ -40,13 +40,17 @@ def rollout_predictor(
     rel_t: float = 1.0 / 128.0,
     context_update: str = "latent",
     tokenizer=None,
+    clip_denoised: bool = False,
 ) -> Predictor:
-    """A `Predictor` backed by `arforcing.rollout.rollout` (one step = one frame: rel_t = 1/128)."""
+    """A `Predictor` backed by `arforcing.rollout.rollout` (one step = one frame: rel_t = 1/128).
+
+    clip_denoised: clip x̂0 to [-1, 1] in every denoising step (off = NWM's behaviour)."""
     from arforcing.rollout import rollout
 
     def predict(x_cond: torch.Tensor, actions: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
         return rollout(model, diffusion, x_cond, actions, rel_t, sampler=sampler, steps=steps, eta=eta,
-                       generator=generator, context_update=context_update, tokenizer=tokenizer)
+                       generator=generator, context_update=context_update, tokenizer=tokenizer,
+                       clip_denoised=clip_denoised)
 
     return predict
 
