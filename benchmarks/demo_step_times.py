@@ -3,7 +3,8 @@
     .venv/bin/python benchmarks/demo_step_times.py [--sizes CDiT-T/4,CDiT-S/4] [--side 32] [--threads 2]
 
 Times one optimizer step of each objective through the real Trainer components (objective step +
-AdamW), on random latents, after 2 warm-up steps; prints seconds per step and frames per second.
+AdamW), on random latents, after 2 warm-up steps; prints the median wall and process-CPU seconds per
+step (on a shared machine the CPU time is the less load-dependent number).
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ def main() -> None:
     ap.add_argument("--goals", type=int, default=4)
     ap.add_argument("--L", type=int, default=8)
     ap.add_argument("--steps", type=int, default=5)
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     ensure_model_sizes()
@@ -49,18 +50,20 @@ def main() -> None:
             obj = build_objective(ObjectiveConfig(name=obj_name, len_traj_pred=args.L))
             g = torch.Generator().manual_seed(0)
             ctx = StepContext(generator=torch.Generator().manual_seed(1), shared_generator=torch.Generator().manual_seed(2))
-            times = []
+            times, cpus = [], []
             for k in range(args.steps + 2):
                 batch = batch_for(obj_name, b, n, args.channels, args.side, g)
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 opt.zero_grad(set_to_none=True)
                 obj.step(model, diffusion, batch, ctx)
                 opt.step()
                 if k >= 2:
                     times.append(time.perf_counter() - t0)
-            dt = sorted(times)[len(times) // 2]
+                    cpus.append(time.process_time() - c0)
+            dt, cpu = sorted(times)[len(times) // 2], sorted(cpus)[len(cpus) // 2]
             print(f"{name:9s} {params / 1e6:5.2f}M params  {obj_name:10s} batch {b:3d} x {n:2d} = {b * n} frames/step: "
-                  f"{dt:.3f} s/step, {b * n / dt:.0f} frames/s (threads {args.threads})", flush=True)
+                  f"wall {dt:.3f} s/step, CPU {cpu:.3f} s/step, {b * n / cpu:.0f} frames per CPU-s "
+                  f"(threads {args.threads})", flush=True)
 
 
 if __name__ == "__main__":

@@ -53,7 +53,7 @@ class TokenizerSpec:
 
 @dataclass(frozen=True)
 class ModelSpec:
-    name: str = "CDiT-S/4"  # arforcing.models.CDiT_models key (the demo adds the /4 sizes, see training.py)
+    name: str = "CDiT-S/8"  # arforcing.models.CDiT_models key (the demo adds /4 and /8 sizes, see training.py)
     context_size: int = 4
     learn_sigma: bool = False
     parameterization: str = "x0"  # eps | x0 | v
@@ -199,12 +199,12 @@ QUICK = DemoProfile(
     description="the README default: the whole pipeline and the trend in <= 15 min on 2 CPU cores, one seed",
     world=WorldSpec(preset="quick", trajectories=40, frames=100, size=48),
     tokenizer=TokenizerSpec(image_size=32),
-    model=ModelSpec(name="CDiT-S/4"),
-    train=TrainSpec(pretrain_steps=360, fork_steps=120),
+    model=ModelSpec(name="CDiT-S/8"),
+    train=TrainSpec(pretrain_steps=900, fork_steps=200),
     arms=CORE_ARMS,
     eval=EvalSpec(samples=6, batch_size=6, plan_horizons_s=(2,), plan_samples=2, closed_loop_episodes=1,
                   closed_loop_execute=8),
-    budget_s={"world": 100, "tokenizer": 1, "latents": 15, "pretrain": 360, "arms": 240, "eval": 160, "report": 25},
+    budget_s={"world": 40, "tokenizer": 1, "latents": 10, "pretrain": 400, "arms": 200, "eval": 220, "report": 25},
 )
 
 FULL = DemoProfile(
@@ -212,14 +212,14 @@ FULL = DemoProfile(
     description="the run whose statistics count: 3 seeds, the len_traj_pred ablation, scratch and the levers (<= 2 h)",
     world=WorldSpec(preset="quick", trajectories=80, frames=100, size=48),
     tokenizer=TokenizerSpec(image_size=32),
-    model=ModelSpec(name="CDiT-S/4"),
-    train=TrainSpec(pretrain_steps=600, fork_steps=200),
+    model=ModelSpec(name="CDiT-S/8"),
+    train=TrainSpec(pretrain_steps=1200, fork_steps=400),
     arms=CORE_ARMS + FULL_EXTRA_ARMS,
-    eval=EvalSpec(samples=16, batch_size=8, plan_horizons_s=(2, 4, 8), plan_samples=6, closed_loop_goals_s=(2, 4),
-                  closed_loop_episodes=4, eval_fork_point=True),
+    eval=EvalSpec(samples=12, batch_size=12, plan_horizons_s=(2, 4), plan_samples=4, closed_loop_goals_s=(2, 4),
+                  closed_loop_episodes=2),
     seeds=3,
     extra_seeds=1,
-    budget_s={"world": 200, "tokenizer": 1, "latents": 60, "pretrain": 1800, "arms": 3300, "eval": 1500, "report": 60},
+    budget_s={"world": 80, "tokenizer": 1, "latents": 20, "pretrain": 1620, "arms": 3600, "eval": 1800, "report": 60},
 )
 
 PROFILES: dict[str, DemoProfile] = {p.name: p for p in (MINI, QUICK, FULL)}

@@ -23,6 +23,7 @@ from arforcing.utils.io import atomic_write_text
 DEMO_SIZES = {
     "CDiT-T/4": dict(depth=6, hidden_size=192, num_heads=3, patch_size=4),
     "CDiT-S/4": dict(depth=4, hidden_size=128, num_heads=4, patch_size=4),
+    "CDiT-S/8": dict(depth=4, hidden_size=128, num_heads=4, patch_size=8),
     "CDiT-N/4": dict(depth=2, hidden_size=64, num_heads=4, patch_size=4),
 }
 
