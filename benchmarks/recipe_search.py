@@ -6,7 +6,7 @@
 Steps, all on one thread (`torch.set_num_threads(1)`), timed by process CPU time:
 1. frames of the training environments' train/test splits (a world written by `world generate`)
    through the data pipeline (`data.images.load_frame`, 4:3 crop, resize to S x S), cached as
-   uint8 next to the data (`ROOT/.recipe_cache_<S>.pt`; loading is not part of the budget);
+   uint8 next to the data (`ROOT/.recipe_cache_<S>_v2.pt`; loading is not part of the budget);
 2. a CDiT trained with next-frame supervision (goal offsets `--offsets A,B` after a 4-frame
    context, NWM's `training_targets` for y/rel_t) with `diffusion.training_losses`, AdamW with a
    short linear warm-up, EMA, until `--budget` CPU seconds are spent;
@@ -43,6 +43,7 @@ from arforcing.evaluation.visual import sample_generators
 from arforcing.metrics.pixel import dequantize, psnr, quantize, ssim
 from arforcing.models.cdit import CDiT
 from arforcing.rollout import rollout
+from arforcing.utils.io import atomic_path
 
 CONTEXT = 4
 
@@ -50,9 +51,9 @@ CONTEXT = 4
 # ------------------------------------------------------------------------------------ data
 def load_world(root: Path, size: int, envs: list[str] | None) -> dict:
     """{env: {"spec", "train": [(frames u8 (T,3,S,S), pos, yaw)], "test": [...]}} (cached)."""
-    cache = root / f".recipe_cache_{size}.pt"
+    cache = root / f".recipe_cache_{size}_v2.pt"
     if cache.exists():
-        data = torch.load(cache, weights_only=False)  # our own cache file, written below
+        data = torch.load(cache, weights_only=True)
     else:
         manifest = json.loads((root / "world" / "manifest.json").read_text())
         data = {}
@@ -67,12 +68,18 @@ def load_world(root: Path, size: int, envs: list[str] | None) -> dict:
                 for name in read_split(f):
                     t = load_trajectory(paths.traj_dir(name))
                     frames = torch.stack([load_frame(t.frame_path(i), size) for i in range(t.n_frames)])
-                    trajs.append((quantize(frames), t.position, t.yaw))
+                    # 8-bit like the JPEGs (< 0.5 level from the resized float frame); poses as tensors
+                    # so the cache loads with weights_only=True
+                    trajs.append((quantize(frames), torch.from_numpy(t.position), torch.from_numpy(t.yaw)))
                 entry[split] = trajs
             data[env] = entry
-        torch.save(data, cache)
+        with atomic_path(cache) as tmp:
+            torch.save(data, tmp)
     for env in data:
         data[env]["spec"] = get_dataset(env, root)
+        for split in ("train", "test"):
+            if split in data[env]:
+                data[env][split] = [(f, p.numpy(), y.numpy()) for f, p, y in data[env][split]]
     if envs:
         data = {e: data[e] for e in envs}
     return data
