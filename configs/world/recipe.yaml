@@ -1,0 +1,36 @@
+# The measured CPU base-model recipe for the embedded world (docs/RESULTS.md, "Base-model recipe (issue 8)",
+# try t4): CDiT-M/8 (1.12M parameters) predicting x0 as a residual on the last context frame, 32x32 pixels
+# (16 tokens per frame), next-frame targets only, 2,200 steps (~300 CPU-s on one thread). Measured with
+# DDIM 2 steps and clipping: evaluate with `--steps ddim2 --clip-denoised` (a fresh model is copy-last).
+base: base.yaml
+model:
+  name: CDiT-M/8
+  input_size: 32
+  in_channels: 3
+  context_size: 4
+  learn_sigma: false
+  x0_residual: true
+diffusion:
+  parameterization: x0
+data:
+  image_size: 32
+  tokenizer: pixel
+  # one next-frame target per context, as measured (4 goals at offset 1 would repeat one target 4 times)
+  goals_per_obs: 1
+  min_goal: 1
+  max_goal: 1
+optim:
+  lr: 2.0e-3
+  weight_decay: 0.0
+  betas: [0.9, 0.999]
+  warmup_steps: 100
+  grad_clip: 1.0
+ema:
+  decay: 0.99
+  warmup: false  # the measurement used a plain 0.99 EMA from step 0
+objective:
+  name: parallel
+train:
+  batch_size: 32
+  max_steps: 2200  # budget by steps: the loss drops between ~1k and ~2k steps
+  num_threads: 1
