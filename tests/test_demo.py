@@ -76,6 +76,14 @@ def test_summary_on_synthetic_runs(tmp_path):
     assert pd["mean"] == pytest.approx(-0.5) and pd["verdict"] == "A better"
     cd = s["closed_loop_differences"]["ar-parallel"]["world_a"]["2"]["success"]
     assert cd["mean"] == pytest.approx(1.0) and cd["verdict"] == "A better"
+    # too few paired samples: the numbers are reported, no significance is claimed
+    few = tmp_path / "few"
+    _write_run(few / "parallel_s0", base[:3], copy[:3], [1.0] * 3, [0.0] * 3)
+    _write_run(few / "ar_s0", base[:3] + 5.0, copy[:3], [0.5] * 3, [1.0] * 3)
+    s_few = build_summary([EvalRun("parallel", 0, few / "parallel_s0"), EvalRun("ar", 0, few / "ar_s0")],
+                          {"world_a": ["world_a"]}, n_boot=200)
+    d_few = s_few["differences"]["ar-parallel"]["world_a"]["time"]["psnr"][0]
+    assert d_few["mean"] == pytest.approx(5.0) and not d_few["excludes_zero"] and "too few" in d_few["verdict"]
     text = format_summary(s)
     assert "ar - parallel" in text and "[copy_last]" in text and "lpips" in text
 

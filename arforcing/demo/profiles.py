@@ -1,14 +1,29 @@
 """Demo profiles: every size, step count and evaluation budget of `arforcing demo` in one place.
 
 A profile is a tree of frozen dataclasses. `get_profile(name, overrides)` returns a profile with
-dotted overrides applied (`--set train.lr=3e-4 model.name=CDiT-T/4`), so a new base-model recipe
-(issue 8) drops in without code changes. `profile_digest` fingerprints what determines the
-results; the pipeline refuses to resume a run directory made with a different profile.
+dotted overrides applied (`--set train.lr=3e-4 --set model.name=CDiT-T/4`; trainer options without
+a profile field go through `train.trainer_overrides`), so a new base-model recipe (issue 8) drops
+in without code changes. The run directory pins the profile (DIR/demo.json): resuming with a
+different one is refused; `section_digest` fingerprints each stage's inputs.
 
-Budgets: `budget_s` maps each stage to its wall-time budget on the reference machine (2-core CPU
-VM, no GPU, which delivers about one core of throughput in total). Step counts were chosen from
-measured step times (see `MEASURED` and benchmarks/RESULTS.md); the pipeline records the measured
-time of every stage in summary.json and warns when a stage overruns its budget.
+Budgets: `budget_s` maps each stage group to its wall-time budget in seconds on the reference
+machine (2-core CPU VM, no GPU; it delivers about one core of throughput, hence one intra-op
+thread). Step counts come from measured step times (`benchmarks/demo_step_times.py`, one thread:
+CDiT-S/8 0.43 CPU-s per 64-frame parallel step, 0.57 for AR Forcing L=8; CDiT-S/4 1.75 / 1.81;
+CDiT-T/4 ~3.3x S/4). The pipeline records wall and CPU time of every stage in summary.json and
+says when a stage overruns. Measured (seconds, wall / CPU; see benchmarks/RESULTS.md):
+
+    stage group   mini budget  mini measured   quick budget  quick measured   full budget
+    world              10         1 / 1             40          33 / 23          80
+    latents             5         2 / 2             10          12 / 8           20
+    pretrain           15         1 / 1            400         424 / 381       1620
+    arms               20         1 / 1            200         192 / 192       3600
+    eval               60         5 / 5            220         179 / 179       1800
+    report             15         4 / 4             25          18 / 18          60
+    total             126        14 / 14           896         862 / 804       7181
+
+(measured at load ~1-2 from other jobs; under load ~8 mini took 33 s wall; full not run yet: its
+budget is extrapolated from the quick step and evaluation costs.)
 """
 
 from __future__ import annotations

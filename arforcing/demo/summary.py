@@ -12,7 +12,8 @@ instead of being hidden in a pooled sample count.
 
 Paired differences (arm - parallel, and model - baseline) pair each sample with the same sample
 of the same seed: all arms of a seed are evaluated on the same observations with the same noise.
-`excludes_zero` and the verdict say whether the 95% interval leaves zero out.
+`excludes_zero` and the verdict say whether the 95% interval leaves zero out; with fewer than
+MIN_N_VERDICT paired samples no verdict is given (the interval is still reported).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from arforcing.metrics import METRICS
 
 SCHEMA = "arforcing.demo.summary/1"
 LEVEL = 0.95
+MIN_N_VERDICT = 8  # paired samples needed before a difference is called significant
 PLAN_HIGHER = {"ate": False, "rpe": False, "pos_err": False, "yaw_err": False}
 CLOSED_HIGHER = {"success": True, "spl": True, "final_dist": False, "final_yaw_err": False, "collisions": False}
 TRAIN_GROUP = "train_envs"  # all training environments pooled
@@ -81,8 +83,10 @@ def hierarchical_bootstrap(groups: Sequence[np.ndarray], *, seed: int, n_boot: i
 def _difference(groups: Sequence[np.ndarray], higher_is_better: bool, *, seed: int, n_boot: int) -> list[dict]:
     rows = []
     for r in hierarchical_bootstrap(groups, seed=seed, n_boot=n_boot):
-        if r["ci_low"] is None:
-            rows.append({**r, "excludes_zero": False, "verdict": "too few samples for a CI"})
+        if r["ci_low"] is None or r["n"] < MIN_N_VERDICT:
+            # a percentile bootstrap of a handful of values is not a 95% interval (with n = 2 both
+            # values negative already "excludes zero"): report the numbers, claim nothing
+            rows.append({**r, "excludes_zero": False, "verdict": f"too few samples (n < {MIN_N_VERDICT}) for a verdict"})
             continue
         entry = difference_entry(Interval(r["mean"], r["ci_low"], r["ci_high"], r["n"]), higher_is_better)
         rows.append({**entry, "n_seeds": r["n_seeds"]})
@@ -300,7 +304,7 @@ def build_summary(runs: Sequence[EvalRun], env_groups: dict[str, list[str]], *, 
         "statistics": {"level": LEVEL, "n_boot": n_boot, "bootstrap_seed": seed,
                        "method": "two-level percentile bootstrap: seeds, then samples within each seed; "
                                  "paired differences pair the same sample of the same seed",
-                       "reference_arm": reference},
+                       "reference_arm": reference, "min_samples_for_a_verdict": MIN_N_VERDICT},
         "environments": env_groups,
         "seeds": {a: b.seeds_of[a] for a in b.arms},
         "absent_metrics": b.absent,
