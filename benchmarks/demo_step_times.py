@@ -36,13 +36,15 @@ def main() -> None:
     ap.add_argument("--L", type=int, default=8)
     ap.add_argument("--steps", type=int, default=5)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--residual", action="store_true", help="x0_residual models (the issue 8 recipe)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     ensure_model_sizes()
     diffusion = create_diffusion("", learn_sigma=False, parameterization="x0")
     for name in args.sizes.split(","):
+        extra = {"x0_residual": True} if args.residual else {}
         model = CDiT_models[name](input_size=args.side, context_size=4, in_channels=args.channels, learn_sigma=False,
-                                  generator=torch.Generator().manual_seed(0))
+                                  generator=torch.Generator().manual_seed(0), **extra)
         params = sum(p.numel() for p in model.parameters())
         opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
         for obj_name, b, n in (("parallel", args.frames // args.goals, args.goals),

@@ -68,9 +68,12 @@ class TokenizerSpec:
 
 @dataclass(frozen=True)
 class ModelSpec:
-    name: str = "CDiT-S/8"  # arforcing.models.CDiT_models key (the demo adds /4 and /8 sizes, see training.py)
+    """Defaults: the issue 8 base-model recipe (docs/RESULTS.md, configs/world/recipe.yaml)."""
+
+    name: str = "CDiT-M/8"  # arforcing.models.CDiT_models key (the demo adds /4 and /8 sizes, see training.py)
     context_size: int = 4
     learn_sigma: bool = False
+    x0_residual: bool = True  # x0 = last context frame + net(...) (needs parameterization x0)
     parameterization: str = "x0"  # eps | x0 | v
     noise_schedule: str = "linear"
     diffusion_steps: int = 1000
@@ -78,18 +81,21 @@ class ModelSpec:
 
 @dataclass(frozen=True)
 class TrainSpec:
-    """Optimisation shared by pretraining and every arm (an arm may change only its objective)."""
+    """Optimisation shared by pretraining and every arm (an arm may change only its objective).
 
-    lr: float = 5e-4
-    warmup_steps: int = 50
+    Defaults: the issue 8 recipe (next-frame parallel targets, lr 2e-3, EMA 0.99, batch 32).
+    """
+
+    lr: float = 2e-3
+    warmup_steps: int = 100
     weight_decay: float = 0.0
     grad_clip: float = 1.0
-    ema_decay: float = 0.995
-    ema_warmup: bool = True
-    batch_size: int = 16  # parallel: observations per optimizer step
-    goals_per_obs: int = 4  # parallel: targets per observation -> batch_size * goals_per_obs frames
-    min_goal: int = -16
-    max_goal: int = 16
+    ema_decay: float = 0.99
+    ema_warmup: bool = False
+    batch_size: int = 32  # parallel: observations per optimizer step
+    goals_per_obs: int = 1  # parallel: targets per observation -> batch_size * goals_per_obs frames
+    min_goal: int = 1
+    max_goal: int = 1
     pretrain_steps: int = 400
     fork_steps: int = 200  # optimizer steps of every forked arm (equal across arms)
     checkpoint_every: int = 100
@@ -129,8 +135,9 @@ class EvalSpec:
     goals_per_obs: int = 1  # time mode generations per observation
     metrics: tuple[str, ...] = ("psnr", "ssim", "lpips", "dreamsim", "fid")
     sampler: str = "ddim"
-    steps: int = 10
-    batch_size: int = 8
+    steps: str = "ddim2"  # respaced chain: "ddim2" (the recipe: t = 500, 0), "10", "25", ...
+    clip_denoised: bool = True  # clip x0 to [-1, 1] while sampling (the recipe; pixels live there)
+    batch_size: int = 16
     n_boot: int = 2000
     video_samples: int = 2
     # open-loop planning
@@ -141,7 +148,7 @@ class EvalSpec:
     plan_elites: int = 4
     plan_repeats: int = 1
     plan_iters: int = 1
-    plan_steps: int = 5  # DDIM steps inside planning rollouts
+    plan_steps: str = "ddim2"  # sampler chain inside planning rollouts
     # closed loop in the world
     closed_loop_goals_s: tuple[float, ...] = (2,)  # goal distances (the goal = the pose k frames ahead)
     closed_loop_episodes: int = 2  # per environment and goal distance
@@ -203,8 +210,8 @@ MINI = DemoProfile(
                     warmup_steps=2, checkpoint_every=6, ema_decay=0.9),
     arms=(ArmSpec("parallel", "parallel", label="continued parallel"),
           ArmSpec("ar_L2", "ar_forcing", len_traj_pred=2, label="AR Forcing L=2")),
-    eval=EvalSpec(horizons_s=(1, 2), samples=3, batch_size=4, steps=3, n_boot=200, video_samples=1,
-                  plan_horizons_s=(2,), plan_samples=2, plan_candidates=4, plan_elites=2, plan_steps=2,
+    eval=EvalSpec(horizons_s=(1, 2), samples=3, batch_size=4, n_boot=200, video_samples=1,
+                  plan_horizons_s=(2,), plan_samples=2, plan_candidates=4, plan_elites=2,
                   closed_loop_episodes=1, closed_loop_execute=8, closed_loop_budget_factor=1.0),
     budget_s={"world": 10, "tokenizer": 1, "latents": 5, "pretrain": 15, "arms": 20, "eval": 60, "report": 15},
 )
@@ -214,12 +221,11 @@ QUICK = DemoProfile(
     description="the README default: the whole pipeline and the trend in <= 15 min on 2 CPU cores, one seed",
     world=WorldSpec(preset="quick", trajectories=40, frames=100, size=48),
     tokenizer=TokenizerSpec(image_size=32),
-    model=ModelSpec(name="CDiT-S/8"),
-    train=TrainSpec(pretrain_steps=900, fork_steps=200),
+    model=ModelSpec(),
+    train=TrainSpec(pretrain_steps=3000, fork_steps=800),
     arms=CORE_ARMS,
-    eval=EvalSpec(samples=6, batch_size=6, plan_horizons_s=(2,), plan_samples=2, closed_loop_episodes=1,
-                  closed_loop_execute=8),
-    budget_s={"world": 40, "tokenizer": 1, "latents": 10, "pretrain": 400, "arms": 200, "eval": 220, "report": 25},
+    eval=EvalSpec(samples=16, plan_horizons_s=(2, 4), plan_samples=6, plan_candidates=32, closed_loop_episodes=3),
+    budget_s={"world": 40, "tokenizer": 1, "latents": 15, "pretrain": 400, "arms": 270, "eval": 120, "report": 30},
 )
 
 FULL = DemoProfile(
@@ -227,14 +233,14 @@ FULL = DemoProfile(
     description="the run whose statistics count: 3 seeds, the len_traj_pred ablation, scratch and the levers (<= 2 h)",
     world=WorldSpec(preset="quick", trajectories=80, frames=100, size=48),
     tokenizer=TokenizerSpec(image_size=32),
-    model=ModelSpec(name="CDiT-S/8"),
-    train=TrainSpec(pretrain_steps=1200, fork_steps=400),
+    model=ModelSpec(),
+    train=TrainSpec(pretrain_steps=4000, fork_steps=1200),
     arms=CORE_ARMS + FULL_EXTRA_ARMS,
-    eval=EvalSpec(samples=12, batch_size=12, plan_horizons_s=(2, 4), plan_samples=4, closed_loop_goals_s=(2, 4),
-                  closed_loop_episodes=2),
+    eval=EvalSpec(samples=32, plan_horizons_s=(2, 4, 8), plan_samples=8, plan_candidates=64, plan_repeats=2,
+                  closed_loop_goals_s=(2, 4), closed_loop_episodes=4),
     seeds=3,
     extra_seeds=1,
-    budget_s={"world": 80, "tokenizer": 1, "latents": 20, "pretrain": 1620, "arms": 3600, "eval": 1800, "report": 60},
+    budget_s={"world": 80, "tokenizer": 1, "latents": 20, "pretrain": 1500, "arms": 4000, "eval": 1000, "report": 60},
 )
 
 PROFILES: dict[str, DemoProfile] = {p.name: p for p in (MINI, QUICK, FULL)}

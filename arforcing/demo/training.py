@@ -66,7 +66,7 @@ def run_config(p: DemoProfile, *, arm: ArmSpec | None, seed: int, root: Path, la
     data = {
         "model": {"name": p.model.name, "input_size": side, "in_channels": channels,
                   "context_size": p.model.context_size, "learn_sigma": p.model.learn_sigma,
-                  "context_noise_embed": ctx_noise > 0},
+                  "x0_residual": p.model.x0_residual, "context_noise_embed": ctx_noise > 0},
         "diffusion": {"diffusion_steps": p.model.diffusion_steps, "noise_schedule": p.model.noise_schedule,
                       "parameterization": p.model.parameterization},
         "data": {"root": str(root), "datasets": list(train_envs), "split": "train",
