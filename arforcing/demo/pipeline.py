@@ -100,13 +100,15 @@ class Demo:
                       else self.p.train.fork_steps) for n, a in arm_runs}
         total_w = sum(weight.values()) or 1
         evals = self.eval_names()
-        plans = [StagePlan("world", "world", b.get("world", 60)), StagePlan("tokenizer", "tokenizer", b.get("tokenizer", 1)),
+        plans = [StagePlan("world", "world", b.get("world", 60)),
+                 StagePlan("tokenizer", "tokenizer", b.get("tokenizer", 1)),
                  StagePlan("latents", "latents", b.get("latents", 30))]
         plans += [StagePlan(f"train_{n}", "pretrain", b.get("pretrain", 60) / len(self.seeds)) for n, _, a in runs
                   if a is None]
         plans += [StagePlan(f"train_{n}", "arms", b.get("arms", 60) * weight[n] / total_w) for n, _ in arm_runs]
         plans += [StagePlan(f"eval_{n}", "eval", b.get("eval", 60) / len(evals)) for n in evals]
-        plans += [StagePlan("summary", "report", b.get("report", 10) / 2), StagePlan("report", "report", b.get("report", 10) / 2)]
+        report = b.get("report", 10)
+        plans += [StagePlan("summary", "report", report / 2), StagePlan("report", "report", report / 2)]
         return plans
 
     # ------------------------------------------------------------------ stages
@@ -194,7 +196,9 @@ class Demo:
         return self._suite
 
     def targets(self, eval_horizon: int) -> list[EvalTarget]:
-        envs = [(e, False) for e in self.train_envs] + ([(e, True) for e in self.heldout_envs] if self.p.eval.heldout else [])
+        envs = [(e, False) for e in self.train_envs]
+        if self.p.eval.heldout:
+            envs += [(e, True) for e in self.heldout_envs]
         return [EvalTarget(e, h, eval_horizon) for e, h in envs]
 
     def _eval_stage(self, name: str, seed: int, eval_horizon: int) -> tuple[dict, list]:

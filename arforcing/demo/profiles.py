@@ -8,22 +8,23 @@ different one is refused; `section_digest` fingerprints each stage's inputs.
 
 Budgets: `budget_s` maps each stage group to its wall-time budget in seconds on the reference
 machine (2-core CPU VM, no GPU; it delivers about one core of throughput, hence one intra-op
-thread). Step counts come from measured step times (`benchmarks/demo_step_times.py`, one thread:
-CDiT-S/8 0.43 CPU-s per 64-frame parallel step, 0.57 for AR Forcing L=8; CDiT-S/4 1.75 / 1.81;
-CDiT-T/4 ~3.3x S/4). The pipeline records wall and CPU time of every stage in summary.json and
-says when a stage overruns. Measured (seconds, wall / CPU; see benchmarks/RESULTS.md):
+thread). Step counts come from measured step times (`benchmarks/demo_step_times.py --residual`:
+CPU seconds per optimizer step of 32 supervised frames with the recipe model CDiT-M/8: parallel
+0.119, AR Forcing L=8 0.202, L=16 0.301; inside the trainer ~0.14 / 0.21 with data loading). The
+pipeline records wall and CPU time of every stage in summary.json and says when a stage overruns.
+Measured (seconds, wall / CPU, machine load ~1; see benchmarks/RESULTS.md):
 
     stage group   mini budget  mini measured   quick budget  quick measured   full budget
-    world              10         1 / 1             40          33 / 23          80
-    latents             5         2 / 2             10          12 / 8           20
-    pretrain           15         1 / 1            400         424 / 381       1620
-    arms               20         1 / 1            200         192 / 192       3600
-    eval               60         5 / 5            220         179 / 179       1800
-    report             15         4 / 4             25          18 / 18          60
-    total             126        14 / 14           896         862 / 804       7181
+    world              10         1 / 1             30          22 / 22          80
+    latents             5         2 / 2             10           8 / 8           20
+    pretrain           15         1 / 1            390         388 / 387       1700
+    arms               20         1 / 1            250         244 / 243       4100
+    eval               60         5 / 5            180         187 / 186       1200
+    report             15         4 / 4             30          26 / 26          60
+    total             126        14 / 14           891         875 / 872       7161
 
-(measured at load ~1-2 from other jobs; under load ~8 mini took 33 s wall; full not run yet: its
-budget is extrapolated from the quick step and evaluation costs.)
+(+ ~4 s of start-up per invocation. Under load ~8 from other jobs mini took 33 s. full has not
+been run: its budget is extrapolated from the quick step and evaluation costs.)
 """
 
 from __future__ import annotations
@@ -222,10 +223,10 @@ QUICK = DemoProfile(
     world=WorldSpec(preset="quick", trajectories=40, frames=100, size=48),
     tokenizer=TokenizerSpec(image_size=32),
     model=ModelSpec(),
-    train=TrainSpec(pretrain_steps=3000, fork_steps=800),
+    train=TrainSpec(pretrain_steps=2800, fork_steps=700),
     arms=CORE_ARMS,
-    eval=EvalSpec(samples=16, plan_horizons_s=(2, 4), plan_samples=6, plan_candidates=32, closed_loop_episodes=3),
-    budget_s={"world": 40, "tokenizer": 1, "latents": 15, "pretrain": 400, "arms": 270, "eval": 120, "report": 30},
+    eval=EvalSpec(samples=16, plan_horizons_s=(2, 4), plan_samples=4, plan_candidates=32, closed_loop_episodes=3),
+    budget_s={"world": 30, "tokenizer": 1, "latents": 10, "pretrain": 390, "arms": 250, "eval": 180, "report": 30},
 )
 
 FULL = DemoProfile(
@@ -236,11 +237,11 @@ FULL = DemoProfile(
     model=ModelSpec(),
     train=TrainSpec(pretrain_steps=4000, fork_steps=1200),
     arms=CORE_ARMS + FULL_EXTRA_ARMS,
-    eval=EvalSpec(samples=32, plan_horizons_s=(2, 4, 8), plan_samples=8, plan_candidates=64, plan_repeats=2,
-                  closed_loop_goals_s=(2, 4), closed_loop_episodes=4),
+    # 12 evaluated runs (3 seeds x 2 core arms + 6 extra arms of seed 0) share the evaluation budget
+    eval=EvalSpec(samples=24, plan_horizons_s=(2, 4), plan_samples=4, plan_candidates=32, closed_loop_episodes=3),
     seeds=3,
     extra_seeds=1,
-    budget_s={"world": 80, "tokenizer": 1, "latents": 20, "pretrain": 1500, "arms": 4000, "eval": 1000, "report": 60},
+    budget_s={"world": 80, "tokenizer": 1, "latents": 20, "pretrain": 1700, "arms": 4100, "eval": 1200, "report": 60},
 )
 
 PROFILES: dict[str, DemoProfile] = {p.name: p for p in (MINI, QUICK, FULL)}

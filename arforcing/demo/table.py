@@ -59,7 +59,7 @@ def default_groups(summary: dict) -> list[str]:
 
 def format_summary(summary: dict, metrics: Sequence[str] = TABLE_METRICS, groups: Sequence[str] | None = None) -> str:
     """The text tables printed at the end of `arforcing demo` (every group is in summary.json)."""
-    out = []
+    out = [f"note: {n}" for n in summary.get("notes", [])]
     absent = summary.get("absent_metrics", {})
     visual = summary.get("visual", {})
     groups = list(groups) if groups is not None else default_groups(summary)
