@@ -1,6 +1,6 @@
 """Per-step training time of the demo's model sizes (parallel vs AR Forcing, matched frames per step).
 
-    .venv/bin/python benchmarks/demo_step_times.py [--sizes CDiT-T/4,CDiT-S/4] [--side 32] [--threads 2]
+    .venv/bin/python benchmarks/demo_step_times.py [--sizes CDiT-T/4,CDiT-Q/4] [--side 32] [--threads 2]
 
 Times one optimizer step of each objective through the real Trainer components (objective step +
 AdamW), on random latents, after 2 warm-up steps; prints the median wall and process-CPU seconds per
@@ -15,7 +15,6 @@ import time
 import torch
 
 from arforcing.config import ObjectiveConfig
-from arforcing.demo.training import ensure_model_sizes
 from arforcing.diffusion import create_diffusion
 from arforcing.models import CDiT_models
 from arforcing.training.objectives import StepContext, build_objective
@@ -28,7 +27,7 @@ def batch_for(kind: str, b: int, n: int, c: int, side: int, g: torch.Generator) 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--sizes", default="CDiT-T/4,CDiT-S/4")
+    ap.add_argument("--sizes", default="CDiT-T/4,CDiT-Q/4")
     ap.add_argument("--side", type=int, default=32)
     ap.add_argument("--channels", type=int, default=3)
     ap.add_argument("--frames", type=int, default=64, help="supervised frames per step")
@@ -39,7 +38,6 @@ def main() -> None:
     ap.add_argument("--residual", action="store_true", help="x0_residual models (the issue 8 recipe)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    ensure_model_sizes()
     diffusion = create_diffusion("", learn_sigma=False, parameterization="x0")
     for name in args.sizes.split(","):
         extra = {"x0_residual": True} if args.residual else {}

@@ -212,7 +212,6 @@ class Demo:
     def run(self) -> dict:
         self.out.mkdir(parents=True, exist_ok=True)
         _check_run_dir(self.out, self.p)
-        tr.ensure_model_sizes()
         torch.set_num_threads(self.p.train.num_threads)
         runner = StageRunner(self.out, self.plans(), log=self.log)
         world = runner.run("world", {"world": self.p.world}, self._world)

@@ -18,25 +18,6 @@ from arforcing.config import Config, apply_overrides, config_from_dict, dump_con
 from arforcing.demo.profiles import ArmSpec, DemoProfile, ar_batch_size
 from arforcing.utils.io import atomic_write_text
 
-# Sizes the demo needs that arforcing.models.registry does not have (yet): patch 4 gives 64 tokens
-# at 32x32 instead of 256, about 4x faster on CPU (issue 7). Registered at run time if missing.
-DEMO_SIZES = {
-    "CDiT-T/4": dict(depth=6, hidden_size=192, num_heads=3, patch_size=4),
-    "CDiT-S/4": dict(depth=4, hidden_size=128, num_heads=4, patch_size=4),
-    "CDiT-S/8": dict(depth=4, hidden_size=128, num_heads=4, patch_size=8),
-    "CDiT-N/4": dict(depth=2, hidden_size=64, num_heads=4, patch_size=4),
-}
-
-
-def ensure_model_sizes() -> None:
-    """Add the DEMO_SIZES the model registry lacks (same factory as the built-in sizes)."""
-    from arforcing.models import registry
-
-    for name, arch in DEMO_SIZES.items():
-        if name not in registry.CDIT_SIZES:
-            registry.CDIT_SIZES[name] = arch
-            registry.CDiT_models[name] = registry._factory(name)
-
 
 def latent_geometry(p: DemoProfile, tokenizer) -> tuple[int, int]:
     """(channels, side) of the latents the model sees."""

@@ -1,4 +1,4 @@
-"""Named CDiT sizes: NWM's four (XL/L/B/S, patch 2) plus three small ones for CPU work.
+"""Named CDiT sizes: NWM's four (XL/L/B/S, patch 2) plus small ones for CPU work.
 
 `CDiT_models[name](**kwargs)` builds a model as NWM's registry does, e.g.
 `CDiT_models["CDiT-XL/2"](context_size=4, input_size=28, in_channels=4)`.
@@ -23,6 +23,12 @@ CDIT_SIZES: dict[str, dict] = {
     # "mini", patch 8: the embedded world's CPU base model (docs/RESULTS.md, base-model recipe; 1.12M params
     # at 32x32 pixels, 4 context frames, learn_sigma=False; meant for x0_residual=True).
     "CDiT-M/8": dict(depth=2, hidden_size=128, num_heads=4, patch_size=8),
+    # Coarser patches of the small sizes: 64 tokens instead of 256 at 32x32 (about 4x cheaper on a CPU);
+    # "Q" (depth 4, width 128) is the size the demo was first budgeted with (benchmarks/RESULTS.md, Demo).
+    "CDiT-T/4": dict(depth=6, hidden_size=192, num_heads=3, patch_size=4),
+    "CDiT-N/4": dict(depth=2, hidden_size=64, num_heads=4, patch_size=4),
+    "CDiT-Q/4": dict(depth=4, hidden_size=128, num_heads=4, patch_size=4),
+    "CDiT-Q/8": dict(depth=4, hidden_size=128, num_heads=4, patch_size=8),
 }
 
 
