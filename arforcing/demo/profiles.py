@@ -122,6 +122,7 @@ class ArmSpec:
     context_update: str = "x0_same_t"
     t_cap: int = 150
     sampler_steps: int = 4
+    pixel_roundtrip: bool = False  # decode -> clip to [-1, 1] -> encode the context (pixels: a clip)
     context_noise_max_t: int = 0
     role: str = "core"  # core (every seed) | ablation | lever (first `extra_seeds` seeds)
     label: str = ""
@@ -195,8 +196,9 @@ FULL_EXTRA_ARMS = (
             label="AR Forcing L=8 from scratch"),
     ArmSpec("ar_L8_capped", "ar_forcing", len_traj_pred=8, context_update="x0_capped_t", role="lever",
             label="AR Forcing L=8, x0 at t<=150"),
-    ArmSpec("ar_L8_sampler", "ar_forcing", len_traj_pred=8, context_update="sampler", role="lever",
-            label="AR Forcing L=8, 4-step DDIM context"),
+    # the context inference feeds: the evaluation's own chain (DDIM 2, x0 clipped to [-1, 1])
+    ArmSpec("ar_L8_sampler", "ar_forcing", len_traj_pred=8, context_update="sampler", sampler_steps=2,
+            pixel_roundtrip=True, role="lever", label="AR Forcing L=8, 2-step DDIM clipped context"),
     ArmSpec("ar_L8_ctxnoise", "ar_forcing", len_traj_pred=8, context_noise_max_t=100, role="lever",
             label="AR Forcing L=8, context noise t<=100"),
 )

@@ -58,6 +58,7 @@ def run_config(p: DemoProfile, *, arm: ArmSpec | None, seed: int, root: Path, la
         "objective": {"name": objective, "len_traj_pred": arm.len_traj_pred if arm else 1,
                       "context_update": arm.context_update if arm else "x0_same_t",
                       "t_cap": arm.t_cap if arm else 150, "sampler_steps": arm.sampler_steps if arm else 4,
+                      "pixel_roundtrip": arm.pixel_roundtrip if arm else False,
                       "context_noise_max_t": ctx_noise},
         "optim": {"lr": t.lr, "warmup_steps": t.warmup_steps, "weight_decay": t.weight_decay,
                   "grad_clip": t.grad_clip},
