@@ -87,6 +87,18 @@ def test_summary_on_synthetic_runs(tmp_path):
     text = format_summary(s)
     assert "ar - parallel" in text and "[copy_last]" in text and "lpips" in text
 
+    # the report's demo section renders these numbers, not others
+    from arforcing.report.summary_section import summary_section
+
+    page = summary_section(s)
+    assert 'id="summary"' in page and "world_a · time" in page
+    assert f"{rows[0]['mean']:.3f} " in page  # the parallel arm's 1 s mean
+    assert f"{d[1]['mean']:+.3f} " in page and 'class="better"' in page  # AR − parallel at 2 s, significant
+    assert f"{vs[0]['mean']:+.3f} " in page and "arm − baseline" in page
+    assert f"{pd['mean']:+.3f} " in page and "Closed loop in the world" in page
+    assert "lpips absent: no AlexNet weights" in page
+    assert summary_section({"visual": {}}) == ""
+
 
 def test_hierarchical_bootstrap_counts_seed_variation():
     rng = np.random.default_rng(1)
@@ -147,7 +159,12 @@ def test_run_configs_match_compute():
         assert cfg.model.context_noise_embed == (arm.context_noise_max_t > 0)
     assert extra_forwards_per_step(p, p.arm("ar_L8")) == 0
     assert extra_forwards_per_step(p, p.arm("ar_L8_capped")) == (frames // 8) * 7
-    assert extra_forwards_per_step(p, p.arm("ar_L8_sampler")) == (frames // 8) * 7 * 4
+    sampler = p.arm("ar_L8_sampler")
+    assert extra_forwards_per_step(p, sampler) == (frames // 8) * 7 * sampler.sampler_steps
+    # the sampler lever trains on the evaluation's own context: its chain, clipped to [-1, 1]
+    cfg = run_config(p, arm=sampler, **common)
+    assert f"ddim{cfg.objective.sampler_steps}" == p.eval.steps and cfg.objective.pixel_roundtrip
+    assert p.eval.clip_denoised
 
 
 def test_stage_markers_skip_and_invalidate(tmp_path):
@@ -181,7 +198,9 @@ def test_mini_demo_end_to_end_and_resume(tmp_path, capsys):
     first = capsys.readouterr()
     assert "ar_L2 - parallel" in first.out  # the terminal table
     s = json.loads((out / "summary.json").read_text())
-    assert (out / "report.html").stat().st_size > 1000
+    page = (out / "report.html").read_text()
+    assert 'id="summary"' in page and "summary-differences" in page  # the pooled section comes first
+    assert "ar_L2 s0 − parallel s0" in page  # per-run pairs: each arm vs its seed's parallel run
     assert set(s["visual"]) == {"parallel", "ar_L2"}
     envs = set(s["environments"])
     assert envs == {"world_office", "world_heldout"}

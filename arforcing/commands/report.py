@@ -15,6 +15,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--labels", default=None, help="comma-separated run labels (default: directory names)")
     p.add_argument("--title", default=None)
     p.add_argument("--max-videos", type=int, default=4, help="side-by-side videos per dataset and mode")
+    p.add_argument("--summary", default=None, metavar="SUMMARY_JSON",
+                   help="a demo's summary.json: rendered first (all arms pooled over seeds, paired differences)")
+    p.add_argument("--pairs", default=None, metavar="A:B,...",
+                   help="run-label pairs whose paired differences to show (default: every pair)")
     p.set_defaults(func=run)
 
 
@@ -22,6 +26,15 @@ def run(args: argparse.Namespace) -> int:
     from arforcing.report import write_report
 
     labels = [s.strip() for s in args.labels.split(",")] if args.labels else None
-    path = write_report(args.runs, args.out, labels=labels, title=args.title, max_videos=args.max_videos)
+    pairs = None
+    if args.pairs:
+        pairs = []
+        for item in args.pairs.split(","):
+            a, sep, b = item.partition(":")
+            if not sep or not a.strip() or not b.strip():
+                raise ValueError(f"--pairs item {item!r}: expected LABEL_A:LABEL_B")
+            pairs.append((a.strip(), b.strip()))
+    path = write_report(args.runs, args.out, labels=labels, title=args.title, max_videos=args.max_videos,
+                        summary=args.summary, pairs=pairs)
     print(f"wrote {path} ({path.stat().st_size / 1024:.0f} KiB)")
     return 0

@@ -293,9 +293,14 @@ class Demo:
         from arforcing.report.html import write_report
 
         names = self.eval_names()
-        path = write_report([self.out / "eval" / n for n in names], self.out / "report.html",
-                            labels=[f"{self._arm_of(n)} s{n.rsplit('_s', 1)[1]}" for n in names],
-                            title=f"arforcing demo: profile {self.p.name}, {self.p.seeds} seed(s)")
+        labels = [f"{self._arm_of(n)} s{n.rsplit('_s', 1)[1]}" for n in names]
+        # paired per-run comparisons: each run against its own seed's continued-parallel run
+        # (all pairs would be quadratic in the 12 runs of `full`)
+        pairs = [(lab, f"parallel s{n.rsplit('_s', 1)[1]}") for n, lab in zip(names, labels)
+                 if self._arm_of(n) != "parallel"]
+        path = write_report([self.out / "eval" / n for n in names], self.out / "report.html", labels=labels,
+                            title=f"arforcing demo: profile {self.p.name}, {self.p.seeds} seed(s)",
+                            summary=self.out / "summary.json", pairs=pairs)
         return {"report": str(path)}, [path]
 
 

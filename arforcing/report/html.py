@@ -168,7 +168,8 @@ def _metric_block(key: str, metric: str, runs: Sequence[tuple[RunData, dict]]) -
     return "".join(parts)
 
 
-def _comparison_block(key: str, runs: Sequence[tuple[RunData, dict]]) -> str:
+def _comparison_block(key: str, runs: Sequence[tuple[RunData, dict]],
+                      pairs: Sequence[tuple[str, str]] | None = None) -> str:
     """Model minus each baseline (from the eval JSON) and run A minus run B (paired, here)."""
     horizons = runs[0][1]["horizons_s"]
     head = "".join(f"<th>{h:g} s</th>" for h in horizons)
@@ -177,10 +178,13 @@ def _comparison_block(key: str, runs: Sequence[tuple[RunData, dict]]) -> str:
         for name, per_metric in data.get("comparisons", {}).items():
             for metric, entries in per_metric.items():
                 rows.append((f"{run.label}: {name}", metric, entries))
-    for i in range(len(runs)):
-        for j in range(i + 1, len(runs)):
-            for metric, entries in compare_models(runs[i][1], runs[j][1]).items():
-                rows.append((f"{runs[i][0].label} − {runs[j][0].label}", metric, entries))
+    by_label = {run.label: (run, data) for run, data in runs}
+    if pairs is None:
+        pairs = [(runs[i][0].label, runs[j][0].label) for i in range(len(runs)) for j in range(i + 1, len(runs))]
+    for a, b in pairs:
+        if a in by_label and b in by_label:
+            for metric, entries in compare_models(by_label[a][1], by_label[b][1]).items():
+                rows.append((f"{a} − {b}", metric, entries))
     if not rows:
         return ""
     body = []
@@ -246,7 +250,8 @@ def _video_block(key: str, runs: Sequence[tuple[RunData, dict]], max_videos: int
     return f'<h3 id="{esc(key)}-videos">Predictions side by side</h3><div class="plots">{"".join(figures)}</div>'
 
 
-def visual_section(key: str, runs: Sequence[tuple[RunData, dict]], max_videos: int = 4) -> str:
+def visual_section(key: str, runs: Sequence[tuple[RunData, dict]], max_videos: int = 4,
+                   pairs: Sequence[tuple[str, str]] | None = None) -> str:
     first = runs[0][1]
     metrics = [m for m in DEFAULT_METRICS if any(m in d.get("metrics", {}) for _, d in runs)]
     idx = first.get("index", {})
@@ -256,7 +261,7 @@ def visual_section(key: str, runs: Sequence[tuple[RunData, dict]], max_videos: i
              f'{first["dataset_fps"]} fps, model steps {first["horizon_steps"]}.</p>')
     body = "".join(_metric_block(key, m, runs) for m in metrics)
     return (f'<section class="visual" id="{esc(key)}"><h2>{esc(first["dataset"])} — {esc(first["mode_name"])}</h2>'
-            f'{intro}{body}{_comparison_block(key, runs)}{_drift_block(key, runs)}{_video_block(key, runs, max_videos)}'
+            f'{intro}{body}{_comparison_block(key, runs, pairs)}{_drift_block(key, runs)}{_video_block(key, runs, max_videos)}'
             f'</section>')
 
 
@@ -277,22 +282,34 @@ def _commands_section(runs: Sequence[RunData]) -> str:
     return f'<section id="commands"><h2>Commands and configs</h2>{"".join(parts)}</section>'
 
 
-def build_report(runs: Sequence[RunData], *, title: str = "arforcing evaluation report", max_videos: int = 4) -> str:
-    """The whole page as a string."""
+def build_report(runs: Sequence[RunData], *, title: str = "arforcing evaluation report", max_videos: int = 4,
+                 summary: dict | None = None, pairs: Sequence[tuple[str, str]] | None = None) -> str:
+    """The whole page as a string.
+
+    summary: a demo summary.json, rendered first (arforcing.report.summary_section).
+    pairs: (label A, label B) run pairs whose paired differences each visual section shows;
+        None = every pair (quadratic in the runs: the demo passes each arm vs its seed's reference).
+    """
     from arforcing.report.planning import planning_section
+    from arforcing.report.summary_section import summary_section
 
     if not runs:
         raise ValueError("a report needs at least one run")
+    labels = [r.label for r in runs]
+    for a, b in pairs or ():
+        if a not in labels or b not in labels:
+            raise ValueError(f"report pair ({a!r}, {b!r}) names a run that is not in the report; runs: {labels}")
     keys = sorted({k for r in runs for k in r.visual})
-    sections = []
+    sections = [summary_section(summary)] if summary else []
     for key in keys:
         group = [(r, r.visual[key]) for r in runs if key in r.visual]
-        sections.append(visual_section(key, group, max_videos))
+        sections.append(visual_section(key, group, max_videos, pairs))
     plan = planning_section(runs)
     run_rows = "".join(
         f'<tr><td class="label">{esc(r.label)}</td><td class="label">{esc(r.path)}</td>'
         f'<td class="label">{esc(", ".join(sorted(r.visual)) or "–")}</td><td>{len(r.planning)}</td></tr>' for r in runs)
-    toc = "".join(f'<li><a href="#{esc(k)}">{esc(k)}</a></li>' for k in keys)
+    toc = '<li><a href="#summary">demo summary</a></li>' if summary else ""
+    toc += "".join(f'<li><a href="#{esc(k)}">{esc(k)}</a></li>' for k in keys)
     if plan:
         toc += '<li><a href="#planning">planning</a></li>'
     return (
@@ -307,8 +324,9 @@ def build_report(runs: Sequence[RunData], *, title: str = "arforcing evaluation 
 
 
 def write_report(run_paths: Sequence[str | Path], out: str | Path, *, labels: Sequence[str] | None = None,
-                 title: str | None = None, max_videos: int = 4) -> Path:
-    """Load the runs, render, write `out` atomically; returns its path."""
+                 title: str | None = None, max_videos: int = 4, summary: str | Path | None = None,
+                 pairs: Sequence[tuple[str, str]] | None = None) -> Path:
+    """Load the runs (and a demo summary.json), render, write `out` atomically; returns its path."""
     from arforcing.utils.io import atomic_write_text
 
     if labels is not None and len(labels) != len(run_paths):
@@ -317,6 +335,13 @@ def write_report(run_paths: Sequence[str | Path], out: str | Path, *, labels: Se
     names = [r.label for r in runs]
     if len(set(names)) != len(names):
         raise ValueError(f"run labels must be unique, got {names}; pass --labels")
-    page = build_report(runs, title=title or "arforcing evaluation report", max_videos=max_videos)
+    summary_data = None
+    if summary is not None:
+        try:
+            summary_data = json.loads(Path(summary).read_text())
+        except (OSError, ValueError) as e:
+            raise ValueError(f"{summary}: cannot read the demo summary JSON ({e})") from e
+    page = build_report(runs, title=title or "arforcing evaluation report", max_videos=max_videos,
+                        summary=summary_data, pairs=pairs)
     atomic_write_text(out, page)
     return Path(out)

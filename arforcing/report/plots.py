@@ -16,7 +16,8 @@ import matplotlib
 matplotlib.use("Agg")  # headless; must precede pyplot
 import matplotlib.pyplot as plt  # noqa: E402
 
-_MODEL_COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b")
+_MODEL_COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf",
+                 "#bcbd22", "#000080")
 _BASELINE_STYLE = {"copy_last": ("#555555", "--", "s"), "mean_frame": ("#999999", ":", "^"),
                    "paper": ("#c98b00", "-.", "x")}
 
