@@ -221,9 +221,11 @@ def test_mini_demo_end_to_end_and_resume(tmp_path, capsys):
                             assert r["ci_low"] <= r["mean"] <= r["ci_high"]
                             n_checked += 1
     assert n_checked == 2 * 2 * 2 * 2 * 2  # arms x envs x modes x metrics x horizons
-    # baselines: copy_last everywhere, mean_frame only where a training split exists
+    # baselines everywhere; the held-out mean frame is the training environment's
     assert set(s["baselines"]["copy_last"]) == envs
-    assert set(s["baselines"]["mean_frame"]) == {"world_office"}
+    assert set(s["baselines"]["mean_frame"]) == envs
+    held = json.loads((out / "eval" / "parallel_s0" / "visual_world_heldout_time.json").read_text())
+    assert held["models"]["mean_frame"]["mean_frame"]["datasets"] == ["world_office"]
     diff = s["differences"]["ar_L2-parallel"]["world_heldout"]["rollout_4fps"]["psnr"]
     assert [r["horizon_s"] for r in diff] == [1.0, 2.0]
     assert all(isinstance(r["excludes_zero"], bool) and r["ci_low"] <= r["mean"] <= r["ci_high"] for r in diff)

@@ -324,3 +324,35 @@ def test_conditioning_matches_nwm_reference_vectors(tmp_path, fixtures_dir):
         train = BatchBuilder(spec, plan, trajs, 8, 4).build(obs)
         np.testing.assert_allclose(train.y[0, 0].numpy(), expected[0], rtol=1e-5, atol=1e-6)
         assert not np.allclose(train.y[0, 1:].numpy(), expected[1:], atol=1e-3)
+
+
+def test_mean_frame_pooled_from_training_datasets(dataset, tmp_path):
+    """A zero-shot dataset's mean_frame comes from other datasets' train splits, weighted by frames."""
+    from arforcing.evaluation.baselines import pooled_mean_frame
+
+    other = "tinyworld_b"
+    register_dataset(DatasetSpec(name=other, metric_waypoint_spacing=0.5), root=dataset)
+    paths_b = DatasetPaths(dataset, other)
+    n = 10  # fewer frames than tinyworld's 2 x 24: the pooled mean must weigh by frames, not datasets
+    t = np.arange(n, dtype=np.float64)
+    write_trajectory(paths_b.traj_dir("trb"), _frames(7, n)[:, ::-1], np.stack([0.4 * t, 0 * t], 1), 0 * t)
+    write_split(paths_b.split_file("train"), ["trb"])
+    paths_a = DatasetPaths(dataset, DATASET)
+    frames = [load_frame(paths_a.traj_dir(nm) / f"{i}.jpg", SIZE) for nm in ("tr0", "tr1") for i in range(24)]
+    frames += [load_frame(paths_b.traj_dir("trb") / f"{i}.jpg", SIZE) for i in range(n)]
+    direct = torch.stack(frames).double().mean(0).float()
+    mean, info = pooled_mean_frame([paths_a, paths_b], SIZE, cache_dir=tmp_path / "cache")
+    torch.testing.assert_close(mean, direct, rtol=0, atol=1e-6)
+    assert info.datasets == (DATASET, other) and info.n_frames_used == 58 and info.n_trajectories == 3
+
+    # in the visual evaluation: the baseline of `other`'s evaluation (no test split needed here: tinyworld's)
+    res = run_visual_eval(StandInPredictor(), _cfg(dataset, mode="time", mean_frame_from=(DATASET, other),
+                                                   metrics=("psnr",)),
+                          tmp_path / "eval", suite=_suite("psnr"), progress=False)
+    assert list(res["models"]["mean_frame"]["mean_frame"]["datasets"]) == [DATASET, other]
+    target = load_frame(paths_a.traj_dir("te0") / "5.jpg", SIZE)  # observation (te0, curr 1), 1 s = 4 frames
+    u8 = lambda x: np.round((x.numpy().clip(-1, 1) + 1) / 2 * 255) / 255  # noqa: E731
+    want = 10 * np.log10(1 / np.mean((u8(direct) - u8(target)) ** 2))
+    np.testing.assert_allclose(res["per_sample"]["mean_frame"]["psnr"][0][0], want, rtol=1e-5)
+    with pytest.raises(ValueError, match="at least one dataset"):
+        pooled_mean_frame([], SIZE)

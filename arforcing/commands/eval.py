@@ -56,6 +56,9 @@ def _register_visual(sub) -> None:
                    help="generations per observation (default 4 in time mode, 1 in rollout mode)")
     v.add_argument("--metrics", default="psnr,ssim,lpips,dreamsim,fid")
     v.add_argument("--baselines", default="copy_last,mean_frame", help="'none' for no baselines")
+    v.add_argument("--mean-frame-from", default="", metavar="DATASETS",
+                   help="comma-separated datasets under ROOT whose train splits give the mean_frame baseline "
+                        "(default: the evaluated dataset; a zero-shot environment without a train split needs this)")
     v.add_argument("--sampler", choices=("ddim", "ddpm"), default="ddim")
     v.add_argument("--steps", default="10", help="sampling steps (respaced chain), e.g. 10, 25, 250")
     v.add_argument("--seed", type=int, default=0)
@@ -113,6 +116,7 @@ def run_visual(args: argparse.Namespace) -> int:
         seed=args.seed, batch_size=args.batch_size, split=args.split, splits_dir=args.splits, index=args.index,
         index_stride=args.index_stride, max_samples=args.max_samples, actions=args.actions, n_boot=args.n_boot,
         save_images=args.save_images, video_samples=args.video_samples, strict_metrics=args.strict_metrics,
+        mean_frame_from=tuple(d.strip() for d in args.mean_frame_from.split(",") if d.strip()),
         weights=MetricWeights(args.alexnet_weights, args.inception_weights, args.dreamsim_cache))
     wm = load_world_model(args.checkpoint, which=args.which, device=args.device, tokenizer=args.tokenizer,
                           tokenizer_path=args.tokenizer_path, image_size=args.image_size)

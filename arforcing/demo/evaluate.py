@@ -5,8 +5,9 @@ run's evaluation directory, which `arforcing report` reads); this module only ch
 settings from the profile. Every arm of a seed is evaluated on the same observations with the same
 per-sample noise (the generators are seeded by (eval seed, observation)), so arms are paired.
 
-The held-out environment has no training split, hence no "mean training frame": there the only
-baseline is copy_last (the visual evaluation computes mean_frame from the dataset's own train split).
+The held-out environment has no training split: its "mean training frame" is the pooled mean of the
+training environments' train splits (`EvalTarget.mean_frame_from`), the constant prediction that
+the model's training data supports.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ class EvalTarget:
     dataset: str
     heldout: bool
     eval_horizon: int  # frames the generated eval indices guarantee after curr_time
+    mean_frame_from: tuple[str, ...] = ()  # held-out: the training environments (no train split of its own)
 
 
 def build_suite(p: DemoProfile):
@@ -71,7 +73,7 @@ def evaluate_run(p: DemoProfile, run_dir: Path, eval_dir: Path, root: Path, targ
             cfg = VisualEvalConfig(
                 root=str(root), dataset=t.dataset, mode=mode, fps=e.rollout_fps, horizons=tuple(e.horizons_s),
                 goals_per_obs=e.goals_per_obs if mode == "time" else 1, metrics=tuple(suite.names),
-                baselines=("copy_last",) if t.heldout else ("copy_last", "mean_frame"), sampler=e.sampler,
+                baselines=("copy_last", "mean_frame"), mean_frame_from=t.mean_frame_from, sampler=e.sampler,
                 steps=chain(e.steps), seed=seed, batch_size=e.batch_size, index=_visual_index(t, p),
                 max_samples=e.samples, n_boot=e.n_boot, video_samples=e.video_samples)
             out = run_visual_eval(predictor, cfg, eval_dir, suite=suite, progress=progress,

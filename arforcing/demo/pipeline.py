@@ -199,7 +199,7 @@ class Demo:
         envs = [(e, False) for e in self.train_envs]
         if self.p.eval.heldout:
             envs += [(e, True) for e in self.heldout_envs]
-        return [EvalTarget(e, h, eval_horizon) for e, h in envs]
+        return [EvalTarget(e, h, eval_horizon, tuple(self.train_envs) if h else ()) for e, h in envs]
 
     def _eval_stage(self, name: str, seed: int, eval_horizon: int) -> tuple[dict, list]:
         eval_dir = self.out / "eval" / name
@@ -265,8 +265,8 @@ class Demo:
             notes.append(f"time mode at {', '.join(f'{h:g}' for h in beyond)} s is beyond the parallel training "
                          f"offsets (|goal| <= {trained_s:g} s = train.max_goal frames at 4 fps): extrapolation")
         if self.heldout_envs and p.eval.heldout:
-            notes.append(f"held-out {', '.join(self.heldout_envs)}: no training split, so no mean_frame baseline "
-                         "there (copy_last only)")
+            notes.append(f"held-out {', '.join(self.heldout_envs)}: no training split of its own; its mean_frame "
+                         f"baseline is the pooled mean frame of the training environments ({', '.join(self.train_envs)})")
         notes.append(f"{p.eval.samples} observations per environment and mode, {p.eval.plan_samples} planning "
                      f"samples and {p.eval.closed_loop_episodes} closed-loop episode(s) per environment and horizon "
                      f"per seed; {p.seeds} seed(s)")

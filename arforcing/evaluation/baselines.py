@@ -2,7 +2,9 @@
 
 - `copy_last`: predict that nothing changes: every future frame = the last context frame.
 - `mean_frame`: predict the average training image of the dataset (pixel mean of the train split
-  at the evaluation resolution), the best constant prediction under squared error.
+  at the evaluation resolution), the best constant prediction under squared error. A dataset
+  without training frames (a zero-shot environment) takes the pooled mean of the datasets the
+  model was trained on (`pooled_mean_frame`): the constant prediction the training data supports.
 
 A world model that does not beat both has not learned the dynamics (see issue 8); every table and
 plot therefore shows them.
@@ -52,6 +54,7 @@ class MeanFrameInfo:
     n_frames_total: int
     n_frames_used: int
     split_sha256: str
+    datasets: tuple[str, ...] = ()  # whose train splits were averaged (filled by pooled_mean_frame)
 
 
 def _frame_subset(counts: Sequence[int], max_frames: int | None) -> list[tuple[int, int]]:
@@ -88,7 +91,8 @@ def mean_training_frame(
     key = hashlib.sha256(f"{paths.dataset}|{split_sha}|{image_size}|{max_frames}".encode()).hexdigest()[:16]
     cached = Path(cache_dir) / f"mean_frame_{paths.dataset}_{image_size}px_{key}" if cache_dir else None
     if cached is not None and (cached / "mean.npy").is_file() and (cached / "info.json").is_file():
-        info = MeanFrameInfo(**json.loads((cached / "info.json").read_text()))
+        stored = json.loads((cached / "info.json").read_text())
+        info = MeanFrameInfo(**{**stored, "datasets": tuple(stored.get("datasets", ()))})
         return torch.from_numpy(np.load(cached / "mean.npy")), info
 
     trajs = [load_trajectory(paths.traj_dir(n)) for n in names]
@@ -106,3 +110,30 @@ def mean_training_frame(
         with atomic_path(cached / "mean.npy") as tmp, open(tmp, "wb") as f:
             np.save(f, mean.numpy())
     return mean, info
+
+
+def pooled_mean_frame(
+    paths: Sequence[DatasetPaths],
+    image_size: int,
+    *,
+    split: str = "train",
+    max_frames: int | None = 4000,
+    cache_dir: str | Path | None = None,
+) -> tuple[torch.Tensor, MeanFrameInfo]:
+    """The mean frame of several datasets' `split`s, each weighted by the frames it averaged.
+
+    Every dataset is averaged (and cached) on its own by `mean_training_frame`, with at most
+    `max_frames` frames each; the pooled mean weighs them by those frame counts, so it equals the
+    mean over all averaged frames.
+    """
+    if not paths:
+        raise ValueError("pooled_mean_frame needs at least one dataset")
+    parts = [mean_training_frame(p, image_size, split=split, max_frames=max_frames, cache_dir=cache_dir)
+             for p in paths]
+    used = [info.n_frames_used for _, info in parts]
+    mean = sum(m.double() * n for (m, _), n in zip(parts, used)) / sum(used)
+    sha = hashlib.sha256("|".join(info.split_sha256 for _, info in parts).encode()).hexdigest()
+    info = MeanFrameInfo(split, image_size, sum(i.n_trajectories for _, i in parts),
+                         sum(i.n_frames_total for _, i in parts), sum(used), sha,
+                         datasets=tuple(p.dataset for p in paths))
+    return mean.float(), info

@@ -29,7 +29,8 @@ import torch
 from arforcing.data.format import DatasetPaths
 from arforcing.data.registry import get_dataset
 from arforcing.evaluation import visual_results as vr
-from arforcing.evaluation.baselines import BASELINE_LABELS, copy_last, mean_training_frame, parse_baselines
+from arforcing.evaluation.baselines import (BASELINE_LABELS, copy_last, mean_training_frame, parse_baselines,
+                                           pooled_mean_frame)
 from arforcing.evaluation.visual_samples import BatchBuilder, EvalBatch, frame_size, load_observations, make_plan
 from arforcing.metrics import DEFAULT_METRICS, MetricSuite, MetricWeights, parse_metric_names
 from arforcing.metrics.pixel import quantize
@@ -80,6 +81,9 @@ class VisualEvalConfig:
     save_images: bool = False
     video_samples: int = 2  # observations whose full prediction is kept for the report
     mean_frame_max: int = 4000
+    # datasets (under `root`) whose train splits give the mean_frame baseline; () = the evaluated
+    # dataset itself. A zero-shot environment has no train split: pass the training datasets.
+    mean_frame_from: tuple[str, ...] = ()
     strict_metrics: bool = False  # a metric without weights is an error instead of being skipped
     weights: MetricWeights = field(default_factory=MetricWeights)
 
@@ -133,8 +137,13 @@ class _Evaluator:
                                     cfg.actions)
         self.mean_frame = self.mean_info = None
         if "mean_frame" in self.baselines:
-            self.mean_frame, self.mean_info = mean_training_frame(
-                self.paths, predictor.image_size, max_frames=cfg.mean_frame_max, cache_dir=self.out / "work")
+            if cfg.mean_frame_from:
+                sources = [DatasetPaths(cfg.root, d, cfg.splits_dir) for d in cfg.mean_frame_from]
+                self.mean_frame, self.mean_info = pooled_mean_frame(
+                    sources, predictor.image_size, max_frames=cfg.mean_frame_max, cache_dir=self.out / "work")
+            else:
+                self.mean_frame, self.mean_info = mean_training_frame(
+                    self.paths, predictor.image_size, max_frames=cfg.mean_frame_max, cache_dir=self.out / "work")
         self.streams = [vr.MODEL, *self.baselines]
 
     def _check_resolution(self) -> None:
