@@ -12,9 +12,11 @@ appends it to the context and drops the oldest frame:
 B is any batch: samples, or samples x candidates for planning (`expand_candidates`). The
 model's context embedding (patchify + position embedding, `model.embed_context`) is computed
 once per generated frame and reused by all denoising steps when the model offers it; the
-context keys/values depend on the timestep and are recomputed inside the model. A model built with
-`x0_residual` (x0 = last context frame + net) then also receives `last_frame = x_cond[:, -1]`, the
-one piece of the context the cached tokens no longer hold.
+context keys/values depend on the timestep and are recomputed inside the model. The action and
+rel_t embeddings (`model.embed_frame_condition`) are likewise computed once per frame: only the
+timestep embedding changes between denoising steps. A model built with `x0_residual` (x0 = last
+context frame + net) then also receives `last_frame = x_cond[:, -1]`, the one piece of the context
+the cached tokens no longer hold.
 
 Randomness comes only from `generator`: a torch.Generator shared by the batch, or a list of B
 generators (one per sample; then sample i's result does not depend on the rest of the batch).
@@ -66,17 +68,21 @@ def sampling_chain(diffusion: GaussianDiffusion, steps: int | str | None) -> Gau
     return diffusion.respaced(steps)
 
 
-def _context_embedder(model: Any) -> Callable[[torch.Tensor], torch.Tensor] | None:
-    """`embed_context` of the model (or of a DDP/FSDP-style `.module`) if its forward takes context_tokens."""
+def _cache_method(model: Any, method: str, kwarg: str) -> Callable[..., torch.Tensor] | None:
+    """`model.<method>` (or that of a DDP/FSDP-style `.module`) if its forward takes `kwarg`.
+
+    embed_context -> context_tokens, embed_frame_condition -> frame_condition: the pieces of a
+    forward that stay fixed across the denoising steps of one frame.
+    """
     target = model
     for _ in range(3):
-        fn = getattr(target, "embed_context", None)
+        fn = getattr(target, method, None)
         if callable(fn):
             try:
                 params = inspect.signature(target.forward).parameters
             except (TypeError, ValueError, AttributeError):
                 return None
-            takes = "context_tokens" in params or any(p.kind is p.VAR_KEYWORD for p in params.values())
+            takes = kwarg in params or any(p.kind is p.VAR_KEYWORD for p in params.values())
             return fn if takes else None
         target = getattr(target, "module", None)
         if target is None:
@@ -152,9 +158,12 @@ def sample_frame(
 ) -> torch.Tensor:
     """One frame from pure noise on `chain`: x_cond (B,K,C,H,W), y (B,3), rel_t (B,) -> (B,C,H,W)."""
     b, _, c, h, w = x_cond.shape
-    embed = _context_embedder(model)
+    embed = _cache_method(model, "embed_context", "context_tokens")
     if embed is not None:
         kwargs = {"y": y, "rel_t": rel_t, "context_tokens": embed(x_cond)}
+        frame_condition = _cache_method(model, "embed_frame_condition", "frame_condition")
+        if frame_condition is not None:  # action and rel_t embeddings: once per frame, not per step
+            kwargs = {"frame_condition": frame_condition(y, rel_t), "context_tokens": kwargs["context_tokens"]}
         if _x0_residual(model):
             kwargs["last_frame"] = x_cond[:, -1]
     else:

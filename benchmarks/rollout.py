@@ -44,10 +44,12 @@ class TimedModel:
     throughput, so the frames/s of a run with timing on is a lower bound.
     """
 
-    def __init__(self, model: torch.nn.Module, sync: bool):
+    def __init__(self, model: torch.nn.Module, sync: bool, frame_cache: bool = True):
         self.model, self.sync, self.seconds = model, sync, 0.0
         if hasattr(model, "embed_context"):
             self.embed_context = self._embed_context  # expose the context API only if the model has it
+        if frame_cache and hasattr(model, "embed_frame_condition"):
+            self.embed_frame_condition = self._embed_frame_condition  # off: y/rel_t embedded at every step
 
     def _timed(self, fn, *args, **kwargs):
         if self.sync:
@@ -62,18 +64,22 @@ class TimedModel:
     def _embed_context(self, x_cond):
         return self._timed(self.model.embed_context, x_cond)
 
+    def _embed_frame_condition(self, y, rel_t):
+        return self._timed(self.model.embed_frame_condition, y, rel_t)
+
     def forward(self, x, t, **kwargs):
         return self._timed(self.model, x, t, **kwargs)
 
     __call__ = forward
 
 
-def bench_rollout(model, diffusion, *, sampler, steps, batch, frames, context, latent, device, seed=0) -> dict:
+def bench_rollout(model, diffusion, *, sampler, steps, batch, frames, context, latent, device, seed=0,
+                  frame_cache: bool = True) -> dict:
     c, h, w = latent
     g = torch.Generator().manual_seed(seed)
     x_cond = torch.randn(batch, context, c, h, w, generator=g).to(device)
     actions = (torch.rand(batch, frames, 3, generator=g) * 2 - 1).to(device)
-    timed = TimedModel(model, sync=device.type == "cuda")
+    timed = TimedModel(model, sync=device.type == "cuda", frame_cache=frame_cache)
     # Warm-up: one frame on a 2-step chain (allocations, kernel selection).
     rollout(model, diffusion, x_cond, actions[:, :1], 1 / 128, sampler=sampler, steps=2, generator=g)
     if device.type == "cuda":
@@ -87,6 +93,7 @@ def bench_rollout(model, diffusion, *, sampler, steps, batch, frames, context, l
     return {
         "sampler": sampler,
         "steps": steps,
+        "frame_cache": frame_cache,
         "batch": batch,
         "frames_per_s": batch * frames / wall,
         "timed_frames": frames,
@@ -139,7 +146,11 @@ def main(argv=None) -> int:
     parser.add_argument("--device", default="cpu", help="device for the small-model rollouts")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     parser.add_argument("--xl-batch", type=int, default=32, help="CDiT-XL/2 forward batch on CUDA")
+    parser.add_argument("--frame-cache", choices=("on", "off", "both"), default="on",
+                        help="embed y/rel_t once per frame (on), at every denoising step (off), or time both "
+                             "side by side and print the speed-up")
     args = parser.parse_args(argv)
+    caches = {"on": (True,), "off": (False,), "both": (False, True)}[args.frame_cache]
 
     torch.set_num_threads(args.threads)
     c, h, w = (int(v) for v in args.latent.lower().split("x"))
@@ -153,18 +164,26 @@ def main(argv=None) -> int:
               "threads": torch.get_num_threads(), "torch": torch.__version__, "machine": platform.machine()}
     if not args.json:
         print(f"# {header}")
-        print(f"{'sampler':>8} {'steps':>5} {'batch':>5} {'frames/s':>10} {'model%':>7} {'frames':>6} {'ms/step':>8}")
+        print(f"{'sampler':>8} {'steps':>5} {'batch':>5} {'cache':>5} {'frames/s':>10} {'model%':>7} {'frames':>6} "
+              f"{'ms/step':>8}")
     for batch in (int(b) for b in args.batches.split(",")):
         for sampler, steps in CONFIGS:
             frames = max(1, min(args.frames, args.max_sample_forwards // (batch * steps)))
-            r = bench_rollout(model, diffusion, sampler=sampler, steps=steps, batch=batch, frames=frames,
-                              context=args.context, latent=(c, h, w), device=device)
-            r.update(header, rollout_frames=args.frames)
-            if args.json:
-                print(json.dumps(r), flush=True)
-            else:
-                print(f"{sampler:>8} {steps:>5} {batch:>5} {r['frames_per_s']:>10.2f} {100 * r['model_share']:>6.1f}% "
-                      f"{frames:>6} {r['ms_per_denoising_step']:>8.2f}", flush=True)
+            fps = {}
+            for cache in caches:
+                r = bench_rollout(model, diffusion, sampler=sampler, steps=steps, batch=batch, frames=frames,
+                                  context=args.context, latent=(c, h, w), device=device, frame_cache=cache)
+                r.update(header, rollout_frames=args.frames)
+                fps[cache] = r["frames_per_s"]
+                if len(caches) == 2 and cache:
+                    r["speedup_vs_no_frame_cache"] = fps[True] / fps[False]
+                if args.json:
+                    print(json.dumps(r), flush=True)
+                else:
+                    extra = f"  x{r['speedup_vs_no_frame_cache']:.3f}" if "speedup_vs_no_frame_cache" in r else ""
+                    print(f"{sampler:>8} {steps:>5} {batch:>5} {'on' if cache else 'off':>5} {r['frames_per_s']:>10.2f} "
+                          f"{100 * r['model_share']:>6.1f}% {frames:>6} {r['ms_per_denoising_step']:>8.2f}{extra}",
+                          flush=True)
     if torch.cuda.is_available():
         r = bench_xl_cuda(args.xl_batch, iters=10)
         if args.json:

@@ -101,6 +101,25 @@ def test_context_tokens_cached_equals_uncached(tiny):
     torch.testing.assert_close(many, ref[:1].expand(3, -1, -1, -1), atol=1e-6, rtol=1e-6)
 
 
+def test_frame_condition_cached_equals_uncached(tiny):
+    """The action + rel_t embedding, computed once per frame, gives bit-identical outputs at any t."""
+    model, inp, _ = tiny
+    with torch.no_grad():
+        ctx = model.embed_context(inp["x_cond"])
+        fc = model.embed_frame_condition(inp["y"], inp["rel_t"])
+        assert fc.shape == (2, 64)
+        for t in (inp["t"], torch.tensor([500, 3]), torch.tensor([0, 999])):
+            ref = model(inp["x"], t, inp["y"], inp["x_cond"], inp["rel_t"])
+            assert torch.equal(model(inp["x"], t, context_tokens=ctx, frame_condition=fc), ref)
+            assert torch.equal(model(inp["x"], t, x_cond=inp["x_cond"], frame_condition=fc), ref)
+    with pytest.raises(ValueError, match="replaces y and rel_t"):
+        model(inp["x"], inp["t"], inp["y"], context_tokens=ctx, frame_condition=fc)
+    with pytest.raises(ValueError, match="needs y"):
+        model(inp["x"], inp["t"], context_tokens=ctx)
+    with pytest.raises(ValueError, match="frame_condition of shape"):
+        model(inp["x"], inp["t"], context_tokens=ctx, frame_condition=fc[:, :10])
+
+
 def test_forward_argument_errors(tiny):
     model, inp, _ = tiny
     ctx = model.embed_context(inp["x_cond"])

@@ -187,23 +187,32 @@ class CDiT(nn.Module):
             raise ValueError("context_noise_level given, but this CDiT was built with context_noise_embed=False")
         return F.layer_norm(tokens.flatten(1, 2), (self.hidden_size,), eps=1e-6)
 
-    def embed_condition(self, t: torch.Tensor, y: torch.Tensor, rel_t: torch.Tensor) -> torch.Tensor:
-        """The vector every adaLN sees: `c (B, D) = t_emb(t) + time_emb(rel_t) + action_emb(y)`.
+    def embed_frame_condition(self, y: torch.Tensor, rel_t: torch.Tensor) -> torch.Tensor:
+        """The part of the adaLN condition that is fixed for one generated frame: `time_emb(rel_t) +
+        action_emb(y)`, `(B, D)`. Sampling computes it once per frame and passes it to every
+        denoising step as `forward(..., frame_condition=...)`; only `t_emb(t)` changes per step.
 
-        t: `(B,)` diffusion timestep in the ORIGINAL 1000-step numbering (int or float);
         y: `(B, 3)` normalised action; rel_t: `(B,)` target frame offset / 128.
         """
-        b = y.shape[0]
-        for name, value in (("t", t), ("rel_t", rel_t)):
-            if tuple(value.shape) != (b,):
-                raise ValueError(f"expected {name} of shape ({b},), got {tuple(value.shape)}")
-        return self.t_embedder(t) + self.time_embedder(rel_t) + self.y_embedder(y)
+        if tuple(rel_t.shape) != (y.shape[0],):
+            raise ValueError(f"expected rel_t of shape ({y.shape[0]},), got {tuple(rel_t.shape)}")
+        return self.time_embedder(rel_t) + self.y_embedder(y)
+
+    def embed_condition(self, t: torch.Tensor, y: torch.Tensor, rel_t: torch.Tensor) -> torch.Tensor:
+        """The vector every adaLN sees: `c (B, D) = t_emb(t) + (time_emb(rel_t) + action_emb(y))`.
+
+        t: `(B,)` diffusion timestep in the ORIGINAL 1000-step numbering (int or float); y, rel_t:
+        see `embed_frame_condition` (the same sum, so the cached and uncached paths agree bit for bit).
+        """
+        if tuple(t.shape) != (y.shape[0],):
+            raise ValueError(f"expected t of shape ({y.shape[0]},), got {tuple(t.shape)}")
+        return self.t_embedder(t) + self.embed_frame_condition(y, rel_t)
 
     # ------------------------------------------------------------------ forward
-    def forward(self, x: torch.Tensor, t: torch.Tensor, y: torch.Tensor, x_cond: torch.Tensor | None = None,
-                rel_t: torch.Tensor | None = None, *, context_tokens: torch.Tensor | None = None,
-                context_noise_level: torch.Tensor | None = None,
-                last_frame: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, t: torch.Tensor, y: torch.Tensor | None = None,
+                x_cond: torch.Tensor | None = None, rel_t: torch.Tensor | None = None, *,
+                context_tokens: torch.Tensor | None = None, context_noise_level: torch.Tensor | None = None,
+                last_frame: torch.Tensor | None = None, frame_condition: torch.Tensor | None = None) -> torch.Tensor:
         """Predict noise (or x0, per the diffusion's parameterization; and variance values) for the target frame.
 
         x: `(B, C, H, W)` noisy target latent; t: `(B,)`; y: `(B, 3)`; rel_t: `(B,)`;
@@ -214,10 +223,15 @@ class CDiT(nn.Module):
         last_frame: `(B or 1, C, H, W)`, only with x0_residual: the frame the residual is added
             to, needed with context_tokens (which no longer hold it); with x_cond it is
             `x_cond[:, -1]` and must not be given.
+        frame_condition: `(B or 1, D)` = `embed_frame_condition(y, rel_t)`, given INSTEAD of y and
+            rel_t (sampling reuses it across the denoising steps of a frame).
         Returns `(B, 2C, H, W)` (prediction, variance values) if learn_sigma else `(B, C, H, W)`.
         """
-        if rel_t is None:
-            raise ValueError("CDiT.forward needs rel_t (B,): the target frame offset / 128")
+        if frame_condition is None and (y is None or rel_t is None):
+            raise ValueError("CDiT.forward needs y (B, 3) and rel_t (B,) (the target frame offset / 128), "
+                             "or frame_condition = embed_frame_condition(y, rel_t)")
+        if frame_condition is not None and (y is not None or rel_t is not None):
+            raise ValueError("CDiT.forward: frame_condition replaces y and rel_t; pass one or the other")
         if (x_cond is None) == (context_tokens is None):
             raise ValueError("CDiT.forward needs exactly one of x_cond or context_tokens")
         if x.ndim != 4 or x.shape[1] != self.in_channels:
@@ -237,7 +251,13 @@ class CDiT(nn.Module):
                                  f"from embed_context, got {tuple(context_tokens.shape)}")
         if context_tokens.shape[0] != b:
             context_tokens = context_tokens.expand(b, -1, -1)
-        c = self.embed_condition(t, y, rel_t)
+        if frame_condition is None:
+            c = self.embed_condition(t, y, rel_t)
+        else:
+            if frame_condition.shape not in ((b, self.hidden_size), (1, self.hidden_size)) or tuple(t.shape) != (b,):
+                raise ValueError(f"expected frame_condition of shape ({b} or 1, {self.hidden_size}) and t of shape "
+                                 f"({b},), got {tuple(frame_condition.shape)} and {tuple(t.shape)}")
+            c = self.t_embedder(t) + frame_condition
         for block in self.blocks:
             tokens = block(tokens, c, context_tokens)
         out = self.unpatchify(self.final_layer(tokens, c))
