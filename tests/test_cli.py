@@ -45,3 +45,26 @@ def test_eval_plan_and_closed_loop_are_registered():
     for argv in (["eval", "plan"], ["eval", "closed-loop"]):
         args = parser.parse_args(argv + ["--checkpoint", "c", "--data", "d", "--dataset", "x", "--out", "o"])
         assert callable(args.func) and args.eval_command == argv[1]
+
+
+def test_eval_threads_option(capsys):
+    """`--threads N` sets torch's intra-op threads before any work; a bad value is a clear error."""
+    import torch
+
+    from arforcing.cli import build_parser, main
+    from arforcing.commands.eval import set_threads
+
+    parser = build_parser()
+    common = ["--checkpoint", "c", "--data", "d", "--dataset", "x", "--out", "o", "--threads", "1"]
+    for argv in (["eval", "visual"], ["eval", "plan"], ["eval", "closed-loop"]):
+        assert parser.parse_args(argv + common).threads == 1
+    before = torch.get_num_threads()
+    try:
+        set_threads(1)
+        assert torch.get_num_threads() == 1
+        set_threads(None)  # leaves it alone
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
+    assert main(["eval", "visual"] + common[:-1] + ["0"]) == 2
+    assert "--threads must be >= 1, got 0" in capsys.readouterr().err

@@ -77,6 +77,8 @@ def _register_visual(sub) -> None:
                    help="clip the predicted x0 to [-1, 1] in every denoising step (default off, as NWM)")
     v.add_argument("--which", choices=("ema", "model"), default="ema", help="weights to evaluate")
     v.add_argument("--device", default="cpu")
+    v.add_argument("--threads", type=int, default=None,
+                   help="torch intra-op CPU threads (default: torch's; 1 is fastest on a 2-core VM)")
     v.add_argument("--tokenizer", default=None, help="model dirs without a training config only")
     v.add_argument("--tokenizer-path", default=None, help="model dirs without a training config only")
     v.add_argument("--image-size", type=int, default=None, help="model dirs without a training config only")
@@ -101,12 +103,24 @@ def _register_compare(sub) -> None:
     c.set_defaults(func=run_compare)
 
 
+def set_threads(threads: int | None) -> None:
+    """`--threads`: torch's intra-op thread count (None leaves torch's default)."""
+    if threads is None:
+        return
+    if threads < 1:
+        raise ValueError(f"--threads must be >= 1, got {threads}")
+    import torch
+
+    torch.set_num_threads(threads)
+
+
 def run_visual(args: argparse.Namespace) -> int:
     from arforcing.evaluation.baselines import parse_baselines
     from arforcing.evaluation.visual import VisualEvalConfig, run_visual_eval
     from arforcing.evaluation.world_model import CheckpointPredictor, load_world_model
     from arforcing.metrics import MetricWeights, parse_metric_names
 
+    set_threads(args.threads)
     metrics = parse_metric_names(args.metrics)  # cheap checks first: nothing is loaded yet
     baselines = parse_baselines(args.baselines)
     steps = int(args.steps) if args.steps.isdigit() else args.steps

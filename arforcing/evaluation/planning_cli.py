@@ -56,6 +56,8 @@ def add_common_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--splits", default=None, help="splits folder (NWM checkout layout); default ROOT/data_splits")
     p.add_argument("--which", choices=("ema", "model"), default="ema")
     p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch intra-op CPU threads (default: torch's; 1 is fastest on a 2-core VM)")
     p.add_argument("--tokenizer", default=None, help="model dirs without a training config only")
     p.add_argument("--tokenizer-path", default=None, help="model dirs without a training config only")
     p.add_argument("--image-size", type=int, default=None, help="model dirs without a training config only")
@@ -99,11 +101,13 @@ def add_closed_loop_parser(eval_subparsers) -> None:
 
 def setup_from_args(args: argparse.Namespace) -> tuple[CEMConfig, PlanPrior | None, PlanningModel]:
     """Cheap checks first (nothing loaded yet), then the checkpoint."""
+    from arforcing.commands.eval import set_threads
     from arforcing.evaluation.planning import planning_model
     from arforcing.planning.cem import CEMConfig
     from arforcing.planning.costs import check_cost_available
     from arforcing.planning.parameterization import PlanPrior, plan_prior
 
+    set_threads(args.threads)
     cem = CEMConfig(args.candidates, args.elites, args.repeats, args.iters, args.max_batch)
     check_cost_available(args.cost, args.alexnet_weights)
     prior = None
