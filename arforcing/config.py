@@ -73,7 +73,7 @@ class ObjectiveConfig:
     len_traj_pred: int = 16  # ar_forcing: L autoregressive steps per sample
     # when non-empty, L is drawn from these per optimizer step (same draw on every rank)
     len_traj_pred_choices: list[int] = field(default_factory=list)
-    context_update: str = "x0_same_t"  # x0_same_t | x0_capped_t | sampler
+    context_update: str = "x0_same_t"  # x0_same_t | x0_capped_t | sampler | ground_truth (control)
     t_cap: int = 150  # x0_capped_t: extra no-grad forward at min(t, t_cap)
     sampler_steps: int = 4  # sampler: k-step DDIM
     pixel_roundtrip: bool = False  # decode -> clip -> encode each generated frame
@@ -142,7 +142,7 @@ class Config:
 
 
 _CHOICES = {
-    ("objective", "context_update"): ("x0_same_t", "x0_capped_t", "sampler"),
+    ("objective", "context_update"): ("x0_same_t", "x0_capped_t", "sampler", "ground_truth"),
     ("diffusion", "parameterization"): ("eps", "x0", "v"),
     ("init", "kind"): ("scratch", "ours", "nwm"),
     ("train", "device"): ("auto", "cpu", "cuda"),

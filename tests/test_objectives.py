@@ -191,6 +191,19 @@ def test_ar_sampler_context_is_a_k_step_ddim_sample():
     assert torch.allclose(model.calls[4]["x_cond"][:, -1], want, atol=1e-6)
 
 
+def test_ar_ground_truth_context_is_teacher_forcing_on_the_window():
+    """The control source: step i sees the window's true frames, and no extra forward runs."""
+    diffusion = create_diffusion("")
+    batch = ar_batch(n=3)
+    model = Recorder(make_model())
+    cfg = ObjectiveConfig(name="ar_forcing", len_traj_pred=3, context_update="ground_truth")
+    build_objective(cfg).step(model, diffusion, batch, ctx())
+    assert [c["grad"] for c in model.calls] == [True, True, True]
+    frames = torch.cat([batch["x_cond"], batch["x_target"]], dim=1)
+    for i, call in enumerate(model.calls):
+        assert torch.equal(call["x_cond"], frames[:, i : i + K])
+
+
 def test_ar_pixel_roundtrip_clips_through_the_tokenizer():
     diffusion = create_diffusion("")
     base = make_model()

@@ -167,6 +167,9 @@ class ARForcingObjective(Objective):
       x0_capped_t x̂0 of an extra no-grad forward on q(x*_i, min(t, t_cap)), same noise: the
                   context is never a high-noise blur
       sampler     a `sampler_steps`-step DDIM sample (eta 0) from fresh noise: what inference feeds
+      ground_truth  x*_i itself (teacher forcing on the same windows): the control that separates
+                  the effect of self-generated contexts from that of the window-shaped batch
+                  (F/L windows of L consecutive targets instead of F independent ones)
     then optionally `pixel_roundtrip` (decode -> clip to [-1,1] -> encode, as NWM's evaluation) and
     `context_noise_max_t` > 0 (noise the generated frame to t_c ~ U{0..max}, 0 = left clean; the model
     receives each context frame's level, 0 for ground truth, through `context_noise_kwarg`).
@@ -250,8 +253,11 @@ class ARForcingObjective(Objective):
                     model, tuple(x0.shape), noise=z, clip_denoised=False, model_kwargs=kwargs,
                     progress=False, generator=ctx.generator,
                 )
+        elif source == "ground_truth":
+            new = x0
         else:
-            raise ValueError(f"objective.context_update = {source!r}: expected x0_same_t, x0_capped_t or sampler")
+            raise ValueError(f"objective.context_update = {source!r}: expected x0_same_t, x0_capped_t, sampler "
+                             "or ground_truth")
         new = new.float()
         if self.cfg.pixel_roundtrip:
             if ctx.tokenizer is None:
