@@ -189,6 +189,26 @@ def test_stage_markers_skip_and_invalidate(tmp_path):
     assert runner.timing()["stages"]["a"]["status"] == "ran"
 
 
+def test_stage_markers_with_a_cwd_relative_run_dir(tmp_path, monkeypatch):
+    """`--out runs/demo`: outputs under a relative run dir are found again on resume."""
+    monkeypatch.chdir(tmp_path)
+    out = Path("runs") / "demo"
+    calls = []
+
+    def work():
+        calls.append(1)
+        (out / "data").mkdir(parents=True, exist_ok=True)
+        (out / "data" / "m.json").write_text("{}")
+        return {}, [out / "data" / "m.json"]
+
+    plans = [StagePlan("a", "g", 1.0)]
+    StageRunner(out, plans, log=lambda m: None).run("a", {"k": 1}, work)
+    marker = json.loads((out / "stages" / "a.json").read_text())
+    assert marker["outputs"] == [str(Path("data") / "m.json")]  # relative to the run directory
+    StageRunner(out, plans, log=lambda m: None).run("a", {"k": 1}, work)
+    assert len(calls) == 1
+
+
 @pytest.mark.slow
 def test_mini_demo_end_to_end_and_resume(tmp_path, capsys):
     from arforcing.cli import main

@@ -115,11 +115,15 @@ class StageRunner:
         result, outputs = fn()
         elapsed, cpu = time.perf_counter() - t0, time.process_time() - c0
         rel = []
+        base = self.out.resolve()
         for p in outputs:
             p = Path(p)
             if not p.exists():
                 raise RuntimeError(f"stage {name} finished but its output {p} does not exist")
-            rel.append(str(p.relative_to(self.out)) if p.is_absolute() and p.is_relative_to(self.out) else str(p))
+            # stored relative to the run directory (read back as out / path): outputs come as paths
+            # under a possibly cwd-relative `out`, so both sides are resolved first
+            full = p.resolve()
+            rel.append(str(full.relative_to(base)) if full.is_relative_to(base) else str(full))
         atomic_write_json(self.marker_path(name), {
             "format": MARKER_FORMAT, "name": name, "group": plan.group, "inputs": section_digest(inputs),
             "outputs": rel, "result": result, "elapsed_s": round(elapsed, 3), "cpu_s": round(cpu, 3),
