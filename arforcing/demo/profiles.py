@@ -14,17 +14,17 @@ CPU seconds per optimizer step of 32 supervised frames with the recipe model CDi
 pipeline records wall and CPU time of every stage in summary.json and says when a stage overruns.
 Measured (seconds, wall / CPU, machine load ~1; see benchmarks/RESULTS.md):
 
-    stage group   mini budget  mini measured   quick budget  quick measured   full budget
-    world              10         1 / 1             30          22 / 22          80
-    latents             5         2 / 2             10           8 / 8           20
-    pretrain           15         1 / 1            390         388 / 387       1700
-    arms               20         1 / 1            250         244 / 243       4100
-    eval               60         5 / 5            180         187 / 186       1200
-    report             15         4 / 4             30          26 / 26          60
-    total             126        14 / 14           891         875 / 872       7161
+    stage group   mini budget  mini measured   quick budget  quick measured   full budget  full measured
+    world              10         1 / 1             30          22 / 22          80          43 / 43
+    latents             5         2 / 2             10           8 / 8           20          15 / 14
+    pretrain           15         1 / 1            390         388 / 387       1700        2127 / 1659
+    arms               20         1 / 1            250         244 / 243       4100        3961 / 3930
+    eval               60         5 / 5            180         187 / 186       1200        1248 / 1245
+    report             15         4 / 4             30          26 / 26          60         118 / 117
+    total             126        14 / 14           891         875 / 872       7161        7511 / 7009
 
-(+ ~4 s of start-up per invocation. Under load ~8 from other jobs mini took 33 s. full has not
-been run: its budget is extrapolated from the quick step and evaluation costs.)
+(+ ~4 s of start-up per invocation. Under load ~8 from other jobs mini took 33 s. full's pretraining
+shared the VM with another job, hence its wall > CPU; on an idle VM full needs about its CPU time.)
 """
 
 from __future__ import annotations
