@@ -359,3 +359,18 @@ def test_rank_streams_are_seeded_seed_times_world_plus_rank(tmp_path):
     assert torch.equal(trainer.generators["rank"].get_state(), torch.Generator().manual_seed(3 * 2 + 1).get_state())
     assert torch.equal(trainer.generators["shared"].get_state(), torch.Generator().manual_seed(3).get_state())
     assert trainer.batches.rank == 1 and trainer.batches.world_size == 2
+
+
+def test_resolve_checkpoint_keeps_a_relative_run_dir_relative(tmp_path, monkeypatch):
+    """`latest` -> step dir in the caller's form, so fresh and resumed runs record the same path."""
+    import os
+
+    from arforcing.training.checkpoint import resolve_checkpoint
+
+    monkeypatch.chdir(tmp_path)
+    step = Path("run") / "checkpoints" / "step_00000005"
+    step.mkdir(parents=True)
+    (step / "state.json").write_text("{}")
+    os.symlink("step_00000005", Path("run") / "checkpoints" / "latest")
+    assert resolve_checkpoint("run") == step
+    assert resolve_checkpoint(tmp_path / "run") == tmp_path / step

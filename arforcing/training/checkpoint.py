@@ -73,7 +73,9 @@ def resolve_checkpoint(path: str | Path) -> Path:
     for root in (p / "checkpoints", p):
         latest = root / "latest"
         if latest.exists() and (latest / "state.json").is_file():
-            return latest.resolve()
+            # the step directory `latest` points to, in the caller's form (relative stays relative:
+            # results recorded from a fresh and from a resumed run then name the same path)
+            return root / os.readlink(latest) if latest.is_symlink() else latest
         found = complete_checkpoints(root)
         if found:
             return found[-1][1]
