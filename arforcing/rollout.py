@@ -68,14 +68,23 @@ def sampling_chain(diffusion: GaussianDiffusion, steps: int | str | None) -> Gau
     return diffusion.respaced(steps)
 
 
+def _wrapped(model: Any):
+    """The model and the modules DDP/FSDP-style wrappers hold in `.module` (at most 3 levels)."""
+    target = model
+    for _ in range(3):
+        yield target
+        target = getattr(target, "module", None)
+        if target is None:
+            return
+
+
 def _cache_method(model: Any, method: str, kwarg: str) -> Callable[..., torch.Tensor] | None:
-    """`model.<method>` (or that of a DDP/FSDP-style `.module`) if its forward takes `kwarg`.
+    """`model.<method>` (or that of a wrapped `.module`) if its forward takes `kwarg`.
 
     embed_context -> context_tokens, embed_frame_condition -> frame_condition: the pieces of a
     forward that stay fixed across the denoising steps of one frame.
     """
-    target = model
-    for _ in range(3):
+    for target in _wrapped(model):
         fn = getattr(target, method, None)
         if callable(fn):
             try:
@@ -84,22 +93,15 @@ def _cache_method(model: Any, method: str, kwarg: str) -> Callable[..., torch.Te
                 return None
             takes = kwarg in params or any(p.kind is p.VAR_KEYWORD for p in params.values())
             return fn if takes else None
-        target = getattr(target, "module", None)
-        if target is None:
-            return None
     return None
 
 
 def _x0_residual(model: Any) -> bool:
     """Whether the model (or a wrapped `.module`) predicts x0 as a residual on the last context frame."""
-    target = model
-    for _ in range(3):
+    for target in _wrapped(model):
         config = getattr(target, "config", None)
         if config is not None and hasattr(config, "x0_residual"):
             return bool(config.x0_residual)
-        target = getattr(target, "module", None)
-        if target is None:
-            break
     return False
 
 
@@ -160,10 +162,12 @@ def sample_frame(
     b, _, c, h, w = x_cond.shape
     embed = _cache_method(model, "embed_context", "context_tokens")
     if embed is not None:
-        kwargs = {"y": y, "rel_t": rel_t, "context_tokens": embed(x_cond)}
+        kwargs = {"context_tokens": embed(x_cond)}
         frame_condition = _cache_method(model, "embed_frame_condition", "frame_condition")
         if frame_condition is not None:  # action and rel_t embeddings: once per frame, not per step
-            kwargs = {"frame_condition": frame_condition(y, rel_t), "context_tokens": kwargs["context_tokens"]}
+            kwargs["frame_condition"] = frame_condition(y, rel_t)
+        else:
+            kwargs.update(y=y, rel_t=rel_t)
         if _x0_residual(model):
             kwargs["last_frame"] = x_cond[:, -1]
     else:

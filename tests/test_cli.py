@@ -52,7 +52,7 @@ def test_eval_threads_option(capsys):
     import torch
 
     from arforcing.cli import build_parser, main
-    from arforcing.commands.eval import set_threads
+    from arforcing.evaluation.planning_cli import set_threads
 
     parser = build_parser()
     common = ["--checkpoint", "c", "--data", "d", "--dataset", "x", "--out", "o", "--threads", "1"]

@@ -103,19 +103,9 @@ def _register_compare(sub) -> None:
     c.set_defaults(func=run_compare)
 
 
-def set_threads(threads: int | None) -> None:
-    """`--threads`: torch's intra-op thread count (None leaves torch's default)."""
-    if threads is None:
-        return
-    if threads < 1:
-        raise ValueError(f"--threads must be >= 1, got {threads}")
-    import torch
-
-    torch.set_num_threads(threads)
-
-
 def run_visual(args: argparse.Namespace) -> int:
     from arforcing.evaluation.baselines import parse_baselines
+    from arforcing.evaluation.planning_cli import set_threads
     from arforcing.evaluation.visual import VisualEvalConfig, run_visual_eval
     from arforcing.evaluation.world_model import CheckpointPredictor, load_world_model
     from arforcing.metrics import MetricWeights, parse_metric_names

@@ -54,7 +54,7 @@ class MeanFrameInfo:
     n_frames_total: int
     n_frames_used: int
     split_sha256: str
-    datasets: tuple[str, ...] = ()  # whose train splits were averaged (filled by pooled_mean_frame)
+    datasets: tuple[str, ...] = ()  # whose train splits were averaged
 
 
 def _frame_subset(counts: Sequence[int], max_frames: int | None) -> list[tuple[int, int]]:
@@ -92,7 +92,7 @@ def mean_training_frame(
     cached = Path(cache_dir) / f"mean_frame_{paths.dataset}_{image_size}px_{key}" if cache_dir else None
     if cached is not None and (cached / "mean.npy").is_file() and (cached / "info.json").is_file():
         stored = json.loads((cached / "info.json").read_text())
-        info = MeanFrameInfo(**{**stored, "datasets": tuple(stored.get("datasets", ()))})
+        info = MeanFrameInfo(**{**stored, "datasets": tuple(stored.get("datasets", (paths.dataset,)))})
         return torch.from_numpy(np.load(cached / "mean.npy")), info
 
     trajs = [load_trajectory(paths.traj_dir(n)) for n in names]
@@ -103,7 +103,8 @@ def mean_training_frame(
         frames = load_frames([trajs[t].frame_path(i) for t, i in chunk], image_size, workers=workers)
         total += frames.double().sum(dim=0)
     mean = (total / len(subset)).float()
-    info = MeanFrameInfo(split, image_size, len(trajs), sum(t.n_frames for t in trajs), len(subset), split_sha)
+    info = MeanFrameInfo(split, image_size, len(trajs), sum(t.n_frames for t in trajs), len(subset), split_sha,
+                         datasets=(paths.dataset,))
     if cached is not None:
         # info first: mean.npy is what marks the cache entry complete
         atomic_write_json(cached / "info.json", asdict(info))
@@ -130,6 +131,8 @@ def pooled_mean_frame(
         raise ValueError("pooled_mean_frame needs at least one dataset")
     parts = [mean_training_frame(p, image_size, split=split, max_frames=max_frames, cache_dir=cache_dir)
              for p in paths]
+    if len(parts) == 1:
+        return parts[0]
     used = [info.n_frames_used for _, info in parts]
     mean = sum(m.double() * n for (m, _), n in zip(parts, used)) / sum(used)
     sha = hashlib.sha256("|".join(info.split_sha256 for _, info in parts).encode()).hexdigest()

@@ -99,9 +99,19 @@ def add_closed_loop_parser(eval_subparsers) -> None:
     c.set_defaults(func=run_closed_loop_command)
 
 
+def set_threads(threads: int | None) -> None:
+    """`--threads` of the eval commands: torch's intra-op thread count (None leaves torch's default)."""
+    if threads is None:
+        return
+    if threads < 1:
+        raise ValueError(f"--threads must be >= 1, got {threads}")
+    import torch
+
+    torch.set_num_threads(threads)
+
+
 def setup_from_args(args: argparse.Namespace) -> tuple[CEMConfig, PlanPrior | None, PlanningModel]:
     """Cheap checks first (nothing loaded yet), then the checkpoint."""
-    from arforcing.commands.eval import set_threads
     from arforcing.evaluation.planning import planning_model
     from arforcing.planning.cem import CEMConfig
     from arforcing.planning.costs import check_cost_available

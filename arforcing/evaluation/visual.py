@@ -29,8 +29,7 @@ import torch
 from arforcing.data.format import DatasetPaths
 from arforcing.data.registry import get_dataset
 from arforcing.evaluation import visual_results as vr
-from arforcing.evaluation.baselines import (BASELINE_LABELS, copy_last, mean_training_frame, parse_baselines,
-                                           pooled_mean_frame)
+from arforcing.evaluation.baselines import BASELINE_LABELS, copy_last, parse_baselines, pooled_mean_frame
 from arforcing.evaluation.visual_samples import BatchBuilder, EvalBatch, frame_size, load_observations, make_plan
 from arforcing.metrics import DEFAULT_METRICS, MetricSuite, MetricWeights, parse_metric_names
 from arforcing.metrics.pixel import quantize
@@ -137,13 +136,9 @@ class _Evaluator:
                                     cfg.actions)
         self.mean_frame = self.mean_info = None
         if "mean_frame" in self.baselines:
-            if cfg.mean_frame_from:
-                sources = [DatasetPaths(cfg.root, d, cfg.splits_dir) for d in cfg.mean_frame_from]
-                self.mean_frame, self.mean_info = pooled_mean_frame(
-                    sources, predictor.image_size, max_frames=cfg.mean_frame_max, cache_dir=self.out / "work")
-            else:
-                self.mean_frame, self.mean_info = mean_training_frame(
-                    self.paths, predictor.image_size, max_frames=cfg.mean_frame_max, cache_dir=self.out / "work")
+            sources = [DatasetPaths(cfg.root, d, cfg.splits_dir) for d in cfg.mean_frame_from or (cfg.dataset,)]
+            self.mean_frame, self.mean_info = pooled_mean_frame(
+                sources, predictor.image_size, max_frames=cfg.mean_frame_max, cache_dir=self.out / "work")
         self.streams = [vr.MODEL, *self.baselines]
 
     def _check_resolution(self) -> None:
