@@ -9,6 +9,10 @@ which applies the same two optional transformations in AR Forcing training and i
   2. `noise_t`: noise the frame to level t_c on the training diffusion's table and label it t_c,
      for models built with `context_noise_embed`. Training draws t_c ~ U{0..max} per frame
      (`noise_levels`); a rollout uses one fixed level, which must lie in that trained range.
+     The noise is an augmentation of what the model *conditions on*: a model that predicts x0 as
+     a residual on the last context frame (`x0_residual`) adds its output to that frame as it
+     was before the noise (`ContextWindow.residual_frame`), so the augmentation never lands in
+     the prediction itself.
 
 The paper's point is that training should see what inference sees; keeping both paths in this
 module is how the code says so.
@@ -45,9 +49,10 @@ class ContextUpdate:
             raise ValueError("a context noise level > 0 needs the training diffusion (its noise table)")
 
     def apply(self, frame: torch.Tensor, *, tokenizer: Any = None, diffusion: Any = None,
-              generator: GeneratorLike = None,
-              levels: Callable[[], torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """(frame', level (B,)) for a generated `frame` (B, C, H, W); no gradient flows through it.
+              generator: GeneratorLike = None, levels: Callable[[], torch.Tensor] | None = None
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(frame', level (B,), clean) for a generated `frame` (B, C, H, W): `clean` is frame' before
+        the context noise (after the round trip). No gradient flows through them.
 
         levels: draws per-frame noise levels (B,) after the round trip (training's U{0..max});
             without it every frame gets `noise_t`.
@@ -67,8 +72,10 @@ class ContextUpdate:
                     raise ValueError("context noise needs the training diffusion (its noise table)")
                 t = levels.to(new.device)
                 noised = diffusion.q_sample(new, t, noise=randn_like(new, generator))
+                clean = new
                 new = torch.where((t > 0).view(-1, *([1] * (new.ndim - 1))), noised, new)  # 0 = left clean
-        return new, levels
+                return new, levels, clean
+        return new, levels, new
 
 
 def pixel_roundtrip(tokenizer: Any, latents: torch.Tensor, generator: GeneratorLike) -> torch.Tensor:
@@ -87,18 +94,45 @@ def pixel_roundtrip(tokenizer: Any, latents: torch.Tensor, generator: GeneratorL
     return out
 
 
+def wrapped_modules(model: Any):
+    """The model and the modules DDP/FSDP-style wrappers hold in `.module` (at most 3 levels)."""
+    target = model
+    for _ in range(3):
+        yield target
+        target = getattr(target, "module", None)
+        if target is None:
+            return
+
+
+def predicts_residual(model: Any) -> bool:
+    """Whether the model (or a wrapped `.module`) predicts x0 as a residual on the last context frame."""
+    for target in wrapped_modules(model):
+        config = getattr(target, "config", None)
+        if config is not None and hasattr(config, "x0_residual"):
+            return bool(config.x0_residual)
+    return False
+
+
 class ContextWindow:
     """The last K frames (B, K, C, H, W), oldest first, with their noise levels (B, K).
 
     `levels` is None for models without a context-noise embedding (nothing to tell them).
+    `residual_frame` (B, C, H, W) is the last frame as it was before its context noise, the frame
+    an x0-residual model adds its output to (= frames[:, -1] when that frame is clean).
     `push` returns a new window; the frames of the old one are not modified.
     """
 
-    def __init__(self, frames: torch.Tensor, levels: torch.Tensor | None = None):
+    def __init__(self, frames: torch.Tensor, levels: torch.Tensor | None = None,
+                 residual_frame: torch.Tensor | None = None):
         if frames.ndim != 5:
             raise ValueError(f"context frames: expected (B, K, C, H, W), got shape {tuple(frames.shape)}")
+        if residual_frame is not None and residual_frame.shape != frames[:, -1].shape:
+            raise ValueError(f"residual_frame: expected shape {tuple(frames[:, -1].shape)}, "
+                             f"got {tuple(residual_frame.shape)}")
         self.frames = frames
         self.levels = levels
+        self._residual_given = residual_frame is not None
+        self.residual_frame = frames[:, -1] if residual_frame is None else residual_frame
 
     @classmethod
     def ground_truth(cls, frames: torch.Tensor, noise_levels: bool = False) -> "ContextWindow":
@@ -107,19 +141,26 @@ class ContextWindow:
         levels = torch.zeros(b, k, dtype=torch.long, device=frames.device) if noise_levels else None
         return cls(frames, levels)
 
-    def push(self, frame: torch.Tensor, level: torch.Tensor | None = None) -> "ContextWindow":
-        """Drop the oldest frame, append `frame` (B, C, H, W) detached, with `level` (B,)."""
+    def push(self, frame: torch.Tensor, level: torch.Tensor | None = None,
+             clean: torch.Tensor | None = None) -> "ContextWindow":
+        """Drop the oldest frame, append `frame` (B, C, H, W) detached, with `level` (B,) and the
+        frame before its context noise, `clean` (None: `frame` is clean)."""
         frames = torch.cat([self.frames[:, 1:], frame.detach().to(self.frames.dtype).unsqueeze(1)], dim=1)
+        clean = None if clean is None else clean.detach().to(self.frames.dtype)
         levels = self.levels
         if levels is not None:
             if level is None:
                 level = torch.zeros(frames.shape[0], dtype=levels.dtype, device=levels.device)
             levels = torch.cat([levels[:, 1:], level.to(levels).view(-1, 1)], dim=1)
-        return ContextWindow(frames, levels)
+        return ContextWindow(frames, levels, clean)
 
-    def model_kwargs(self, noise_kwarg: str = "context_noise_level") -> dict[str, torch.Tensor]:
-        """The model's context arguments: x_cond, and the levels when the window keeps them."""
+    def model_kwargs(self, noise_kwarg: str = "context_noise_level", residual: bool = False
+                     ) -> dict[str, torch.Tensor]:
+        """The model's context arguments: x_cond, the levels when the window keeps them, and with
+        `residual` (the model predicts x0 on the last frame) that frame before its context noise."""
         kwargs = {"x_cond": self.frames}
         if self.levels is not None:
             kwargs[noise_kwarg] = self.levels
+        if residual and self._residual_given:
+            kwargs["last_frame"] = self.residual_frame
         return kwargs

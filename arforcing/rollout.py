@@ -31,7 +31,7 @@ from typing import Any, Callable, Sequence
 
 import torch
 
-from arforcing.context import ContextUpdate, ContextWindow
+from arforcing.context import ContextUpdate, ContextWindow, wrapped_modules, predicts_residual
 from arforcing.diffusion import GaussianDiffusion, randn_like
 from arforcing.diffusion.noise import GeneratorLike
 
@@ -70,23 +70,13 @@ def sampling_chain(diffusion: GaussianDiffusion, steps: int | str | None) -> Gau
     return diffusion.respaced(steps)
 
 
-def _wrapped(model: Any):
-    """The model and the modules DDP/FSDP-style wrappers hold in `.module` (at most 3 levels)."""
-    target = model
-    for _ in range(3):
-        yield target
-        target = getattr(target, "module", None)
-        if target is None:
-            return
-
-
 def _cache_method(model: Any, method: str, kwarg: str) -> Callable[..., torch.Tensor] | None:
     """`model.<method>` (or that of a wrapped `.module`) if its forward takes `kwarg`.
 
     embed_context -> context_tokens, embed_frame_condition -> frame_condition: the pieces of a
     forward that stay fixed across the denoising steps of one frame.
     """
-    for target in _wrapped(model):
+    for target in wrapped_modules(model):
         fn = getattr(target, method, None)
         if callable(fn):
             try:
@@ -96,15 +86,6 @@ def _cache_method(model: Any, method: str, kwarg: str) -> Callable[..., torch.Te
             takes = kwarg in params or any(p.kind is p.VAR_KEYWORD for p in params.values())
             return fn if takes else None
     return None
-
-
-def _x0_residual(model: Any) -> bool:
-    """Whether the model (or a wrapped `.module`) predicts x0 as a residual on the last context frame."""
-    for target in _wrapped(model):
-        config = getattr(target, "config", None)
-        if config is not None and hasattr(config, "x0_residual"):
-            return bool(config.x0_residual)
-    return False
 
 
 def _as_rel_t(rel_t, batch: int, steps: int, device, dtype) -> torch.Tensor:
@@ -154,11 +135,14 @@ def sample_frame(
     generator: GeneratorLike,
     clip_denoised: bool = False,
     context_noise_level: torch.Tensor | None = None,
+    residual_frame: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """One frame from pure noise on `chain`: x_cond (B,K,C,H,W), y (B,3), rel_t (B,) -> (B,C,H,W).
 
     context_noise_level: (B, K) noise level of each context frame, for models trained with context
     noise (None: the model is not told any).
+    residual_frame: (B, C, H, W) the frame an x0-residual model adds its output to, when it is not
+    x_cond[:, -1] (a context frame seen with context noise: its clean version; `ContextWindow`).
     """
     b, _, c, h, w = x_cond.shape
     embed = _cache_method(model, "embed_context", "context_tokens")
@@ -170,10 +154,12 @@ def sample_frame(
             kwargs["frame_condition"] = frame_condition(y, rel_t)
         else:
             kwargs.update(y=y, rel_t=rel_t)
-        if _x0_residual(model):
-            kwargs["last_frame"] = x_cond[:, -1]
+        if predicts_residual(model):
+            kwargs["last_frame"] = x_cond[:, -1] if residual_frame is None else residual_frame
     else:
         kwargs = {"y": y, "x_cond": x_cond, "rel_t": rel_t, **levels}
+        if residual_frame is not None and predicts_residual(model):
+            kwargs["last_frame"] = residual_frame
     shape = (b, c, h, w)
     noise = randn_like(torch.empty(shape, device=x_cond.device, dtype=x_cond.dtype), generator)
     if sampler == "renoise":
@@ -270,12 +256,13 @@ def rollout(
     frame = x_cond[:, -1]
     for k in range(n):
         frame = sample_frame(model, chain, window.frames, actions[:, k], rel[:, k], sampler=sampler, eta=eta,
-                             generator=gen, clip_denoised=clip_denoised, context_noise_level=window.levels)
+                             generator=gen, clip_denoised=clip_denoised, context_noise_level=window.levels,
+                             residual_frame=window.residual_frame)
         if return_all:
             frames.append(frame)
         if k + 1 < n:  # the context after the last step is never used
-            new, level = update.apply(frame, tokenizer=tokenizer, diffusion=diffusion, generator=gen)
-            window = window.push(new, level)
+            new, level, clean = update.apply(frame, tokenizer=tokenizer, diffusion=diffusion, generator=gen)
+            window = window.push(new, level, clean)
     return torch.stack(frames, dim=1) if return_all else frame
 
 

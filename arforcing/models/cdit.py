@@ -221,8 +221,8 @@ class CDiT(nn.Module):
         a batch of 1 is broadcast, e.g. to many planning candidates).
         context_noise_level: `(B, K)`, see `embed_context` (only together with x_cond).
         last_frame: `(B or 1, C, H, W)`, only with x0_residual: the frame the residual is added
-            to, needed with context_tokens (which no longer hold it); with x_cond it is
-            `x_cond[:, -1]` and must not be given.
+            to, needed with context_tokens (which no longer hold it); with x_cond it defaults to
+            `x_cond[:, -1]` (given when that frame carries context noise: its clean version).
         frame_condition: `(B or 1, D)` = `embed_frame_condition(y, rel_t)`, given INSTEAD of y and
             rel_t (sampling reuses it across the denoising steps of a frame).
         Returns `(B, 2C, H, W)` (prediction, variance values) if learn_sigma else `(B, C, H, W)`.
@@ -273,9 +273,7 @@ class CDiT(nn.Module):
             if last_frame is not None:
                 raise ValueError("last_frame given, but this CDiT was built with x0_residual=False")
             return None
-        if x_cond is not None:
-            if last_frame is not None:
-                raise ValueError("CDiT.forward: last_frame is x_cond[:, -1]; pass it only with context_tokens")
+        if x_cond is not None and last_frame is None:
             return x_cond[:, -1]
         if last_frame is None:
             raise ValueError("CDiT.forward with x0_residual=True and context_tokens needs last_frame (B, C, H, W): "

@@ -63,6 +63,17 @@ def test_residual_adds_the_last_frame_to_the_plain_output_only():
     assert torch.equal(a[:, C:], b[:, C:])
 
 
+def test_last_frame_with_x_cond_replaces_the_residual_base():
+    """A context frame seen with context noise conditions the model; its clean version is the residual base."""
+    inp = inputs()
+    res, plain = randomised(True, learn_sigma=False), randomised(False, learn_sigma=False)
+    plain.load_state_dict(res.state_dict(), strict=True)
+    base = torch.rand(2, C, S, S, generator=torch.Generator().manual_seed(8))
+    with torch.no_grad():
+        a, b = res(**inp, last_frame=base), plain(**inp)
+    torch.testing.assert_close(a, b + base, atol=0, rtol=0)
+
+
 def test_cached_context_with_last_frame_equals_uncached():
     model, inp = randomised(), inputs()
     with torch.no_grad():
@@ -85,8 +96,8 @@ def test_last_frame_errors():
         model(inp["x"], inp["t"], inp["y"], **common)
     with pytest.raises(ValueError, match="last_frame of shape"):
         model(inp["x"], inp["t"], inp["y"], **common, last_frame=inp["x_cond"][:, -1, :1])
-    with pytest.raises(ValueError, match="only with context_tokens"):
-        model(**inp, last_frame=inp["x_cond"][:, -1])
+    with pytest.raises(ValueError, match="last_frame of shape"):
+        model(**inp, last_frame=inp["x_cond"][:, -1, :1])
     with pytest.raises(ValueError, match="x0_residual=False"):
         fresh(x0_residual=False)(inp["x"], inp["t"], inp["y"], **common, last_frame=inp["x_cond"][:, -1])
 
@@ -159,6 +170,57 @@ def test_ar_forcing_trains_a_residual_model(source):
     metrics = obj.step(model, create_diffusion("", parameterization="x0", learn_sigma=False), batch, ctx)
     assert torch.isfinite(metrics["loss"]) and metrics["frames"].item() == 6
     assert all(p.grad is not None for p in model.parameters())
+
+
+class ForwardSpy(torch.nn.Module):
+    """Wraps a CDiT (`.module`, DDP-style) and records the context arguments of every call."""
+
+    def __init__(self, model):
+        super().__init__()
+        self.module, self.calls = model, []
+
+    def forward(self, x, t, **kwargs):
+        self.calls.append({k: kwargs.get(k) for k in ("x_cond", "context_noise_level", "last_frame")})
+        return self.module(x, t, **kwargs)
+
+
+def test_ar_forcing_with_context_noise_adds_x0_to_the_clean_fed_back_frame():
+    """Generated frames enter the context noised to t_c ~ U{0..max}; the residual base is the frame
+    before that noise, so the augmentation conditions the model but never lands in its output."""
+    model = CDiT_models["CDiT-N/2"](input_size=S, context_size=K, in_channels=C, learn_sigma=False, x0_residual=True,
+                                    context_noise_embed=True, generator=torch.Generator().manual_seed(0))
+    spy = ForwardSpy(model.train())
+    g = torch.Generator().manual_seed(3)
+    batch = {"x_cond": torch.rand(2, K, C, S, S, generator=g) * 2 - 1,
+             "x_target": torch.rand(2, 3, C, S, S, generator=g) * 2 - 1,
+             "y": torch.rand(2, 3, 3, generator=g), "rel_t": torch.full((2, 3), 1 / 128)}
+    obj = build_objective(ARForcingConfig(len_traj_pred=3, context_noise_max_t=100))
+    ctx = StepContext(generator=torch.Generator().manual_seed(5), shared_generator=torch.Generator().manual_seed(7))
+    metrics = obj.step(spy, create_diffusion("", parameterization="x0", learn_sigma=False), batch, ctx)
+    assert torch.isfinite(metrics["loss"])
+    first, later = spy.calls[0], spy.calls[1:]
+    assert first["last_frame"] is None  # ground truth only: the residual base is x_cond[:, -1]
+    noised = [c for c in later if (c["context_noise_level"][:, -1] > 0).all()]
+    assert noised, "no step fed back a noised frame"
+    for call in noised:
+        assert call["last_frame"] is not None
+        assert not torch.allclose(call["last_frame"], call["x_cond"][:, -1], atol=1e-3)
+        # the clean frame is the mean of the noised one: x_cond = sqrt(a) * clean + sqrt(1 - a) * eps
+        assert (call["last_frame"] - call["x_cond"][:, -1]).abs().mean() < 1.0
+
+
+def test_rollout_with_context_noise_adds_x0_to_the_clean_generated_frame():
+    from arforcing.context import ContextUpdate
+
+    model = CDiT_models["CDiT-N/2"](input_size=S, context_size=K, in_channels=C, learn_sigma=False, x0_residual=True,
+                                    context_noise_embed=True, generator=torch.Generator().manual_seed(0)).eval()
+    x_cond, actions = _rollout_inputs()
+    diffusion = create_diffusion("", parameterization="x0", learn_sigma=False)
+    # a fresh residual model outputs exactly its residual base: with the clean base the rollout
+    # stays copy-last although every generated frame re-enters the context noised to t_c = 50
+    frames = rollout(model, diffusion, x_cond, actions, 1 / 128, steps="ddim2", update=ContextUpdate(noise_t=50),
+                     generator=torch.Generator().manual_seed(1))
+    assert torch.equal(frames, x_cond[:, -1:].expand_as(frames))
 
 
 # ------------------------------------------------------------------------------------- rollout

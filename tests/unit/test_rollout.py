@@ -267,9 +267,10 @@ def test_context_noise_rollout_labels_generated_frames_with_their_trained_level(
     frame = chain.ddim_sample_loop(OldestPlusAction(), (2, C, S, S), noise=noise, model_kwargs={
         "y": actions[:, 0], "x_cond": first, "rel_t": rel[:, 0]})
     window = ContextWindow.ground_truth(first, noise_levels=True)
-    new, level = ContextUpdate(noise_t=50).apply(frame, diffusion=x0_diffusion, generator=gen2)
-    window = window.push(new, level)
+    new, level, clean = ContextUpdate(noise_t=50).apply(frame, diffusion=x0_diffusion, generator=gen2)
+    window = window.push(new, level, clean)
     assert torch.allclose(model.contexts[2], window.frames, atol=1e-6)
     assert not torch.allclose(window.frames[:, -1], frame, atol=1e-3)  # it really was noised
+    assert torch.equal(window.residual_frame, frame)  # what an x0-residual model adds its output to
     with pytest.raises(ValueError, match="context noise level -1"):
         ContextUpdate(noise_t=-1).check()

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import torch
 
 from arforcing.config import ConfigError, ObjectiveConfig
-from arforcing.context import ContextUpdate, ContextWindow
+from arforcing.context import ContextUpdate, ContextWindow, predicts_residual
 from arforcing.training.objectives.base import (
     ForwardCount, Objective, StepContext, checked_chain, loss_terms, register_objective,
 )
@@ -113,6 +113,7 @@ class ARForcingObjective(Objective):
             raise ValueError(f"ar_forcing: L = {L} but the batch holds {x_target.shape[1]} target frames")
         noisy_context = self.cfg.context_noise_max_t > 0
         window = ContextWindow.ground_truth(x_cond, noise_levels=noisy_context)
+        residual = predicts_residual(model)  # adds x0 to the last frame before its context noise
         update = ContextUpdate(pixel_roundtrip=self.cfg.pixel_roundtrip)
         if self.cfg.pixel_roundtrip and ctx.tokenizer is None:
             raise ValueError("objective.pixel_roundtrip needs a tokenizer (data.tokenizer)")
@@ -121,7 +122,7 @@ class ARForcingObjective(Objective):
         for i in range(L):
             x0 = x_target[:, i]
             kwargs = {"y": batch["y"][:, i], "rel_t": batch["rel_t"][:, i],
-                      **window.model_kwargs(self.context_noise_kwarg)}
+                      **window.model_kwargs(self.context_noise_kwarg, residual=residual)}
             t = ctx.randint(diffusion.num_timesteps, B)
             noise = ctx.randn(x0.shape)
             with ctx.micro_step(final=i == L - 1):
@@ -139,11 +140,11 @@ class ARForcingObjective(Objective):
                 break  # the last prediction conditions nothing
             new = self._context_frame(model, diffusion, pred_xstart, x0, t, noise, kwargs, ctx).float()
             levels = (lambda: ctx.randint(self.cfg.context_noise_max_t + 1, B)) if noisy_context else None
-            new, levels = update.apply(new, tokenizer=ctx.tokenizer, diffusion=diffusion, generator=ctx.generator,
-                                       levels=levels)
+            new, levels, clean = update.apply(new, tokenizer=ctx.tokenizer, diffusion=diffusion,
+                                              generator=ctx.generator, levels=levels)
             ctx.add_visual("target", x0)
             ctx.add_visual(f"context fed back ({self.cfg.context_source})", new)
-            window = window.push(new, levels)  # stop-gradient: the next step sees a fixed observation
+            window = window.push(new, levels, clean)  # stop-gradient: the next step sees a fixed observation
         metrics.update({k: v / L for k, v in sums.items()})
         metrics["frames"] = torch.tensor(float(B * L))
         metrics["samples"] = torch.tensor(float(B))
