@@ -298,12 +298,12 @@ FULL = DemoProfile(
     # ~350 pairs (~7 CPU-h of planning), which does not fit 2 h.
     eval=EvalSpec(samples=16, video_samples=1, plan_horizons_s=(2, 4, 8), plan_samples=4, plan_candidates=32,
                   closed_loop_goals_s=(2, 4), closed_loop_episodes=2,
-                  plan_arms=("parallel", "ar_L8", "ar_L8_sampler"), policy_steps=400),
+                  plan_arms=("parallel", "ar_L8", "ar_L8_sampler"), policy_steps=1000),
     seeds=3,
     extra_seeds=1,
     shared_pretrain=True,
     budget_s={"world": 80, "tokenizer": 1, "latents": 20, "world_metrics": 100, "pretrain": 400, "arms": 2700,
-              "eval": 2100, "policies": 600, "report": 100},
+              "eval": 2100, "policies": 900, "report": 100},
 )
 
 PROFILES: dict[str, DemoProfile] = {p.name: p for p in (MINI, QUICK, FULL)}

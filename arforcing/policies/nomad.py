@@ -44,6 +44,9 @@ class NoMaDConfig:
     depth_coefficient: float = 1.0
     depth_divisor: int = 8
     norm_group_channels: int = 16  # channels per GroupNorm group in the encoders
+    # stride of EfficientNet's first MBConv stage (1 as published; 2 quarters the pixels every later
+    # block sees, which is most of a small encoder's cost; no parameter changes)
+    first_stage_stride: int = 1
     include_top: bool = True  # the unused 1000-way `_fc` head is part of the published state dict
     action_min: list[float] = field(default_factory=lambda: [-2.5, -4.0])  # per-step dx, dy bounds
     action_max: list[float] = field(default_factory=lambda: [5.0, 4.0])
@@ -78,10 +81,17 @@ def efficientnet(in_channels: int, config: NoMaDConfig) -> nn.Module:
         from efficientnet_pytorch import EfficientNet
     except ImportError as err:  # declared in pyproject; a clear message if the install lacks it
         raise ImportError("NoMaD needs the efficientnet_pytorch package (pip install efficientnet_pytorch)") from err
+    from efficientnet_pytorch.utils import get_model_params
+
     overrides = {"include_top": config.include_top, "depth_divisor": config.depth_divisor}
     if config.width_coefficient != 1.0 or config.depth_coefficient != 1.0:
         overrides.update(width_coefficient=config.width_coefficient, depth_coefficient=config.depth_coefficient)
-    net = EfficientNet.from_name("efficientnet-b0", in_channels=in_channels, **overrides)
+    if config.first_stage_stride not in (1, 2):
+        raise ValueError(f"NoMaD first_stage_stride {config.first_stage_stride}: expected 1 or 2")
+    blocks, params = get_model_params("efficientnet-b0", overrides)  # what EfficientNet.from_name builds
+    blocks[0] = blocks[0]._replace(stride=[config.first_stage_stride])
+    net = EfficientNet(blocks, params)
+    net._change_in_channels(in_channels)
     return replace_batchnorm(net, config.norm_group_channels)
 
 

@@ -6,10 +6,10 @@
 CPU sizes keep the published structure (module names, heads, loss, sampler) and shrink the
 encoders (MobileNetV2 at width 0.5 with fewer blocks; EfficientNet-B0 scaled to width 0.25 and
 depth 0.1, i.e. one block per stage, with GroupNorm over 8 channels so narrow layers keep several
-groups), the embeddings and the UNet. They read 64x48 frames (the embedded world's size) and
+groups, and a stride-2 first stage so its five encoder passes per sample run at a quarter of the
+pixels), the embeddings and the UNet. They read 64x48 frames (the embedded world's size) and
 predict L = 8 steps (the 2 s planning horizon at 4 Hz; the published GNM predicts only 5).
-Measured cost (one thread, batch 32, forward + backward + Adam): gnm-cpu 0.32 CPU-s per step,
-nomad-cpu 0.78 (docs/policies.md).
+Training cost per step: `benchmarks/policy_steps.py` (docs/policies.md has the numbers).
 """
 
 from __future__ import annotations
@@ -44,7 +44,8 @@ def _gnm_tiny() -> GNMConfig:
 def _nomad_cpu() -> NoMaDConfig:
     return NoMaDConfig(encoding_size=96, attn_heads=4, attn_layers=2, down_dims=[16, 32, 64],
                        diffusion_step_embed_dim=32, width_coefficient=0.25, depth_coefficient=0.1,
-                       depth_divisor=8, norm_group_channels=8, include_top=False, image_width=64, image_height=48)
+                       depth_divisor=8, norm_group_channels=8, include_top=False, first_stage_stride=2,
+                       image_width=64, image_height=48)
 
 
 def _nomad_tiny() -> NoMaDConfig:

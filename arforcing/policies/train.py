@@ -235,7 +235,9 @@ def world_policy_config(kind: str, root: str | Path, datasets: list[str], *, ste
         optim = {"optimizer": "adam", "lr": 7e-4, "betas": [0.9, 0.98]}
     elif kind == "nomad":
         loss = {"alpha": 1e-4, "min_action": 3, "max_action": 20, "goal_mask_prob": 0.5}
-        optim = {"optimizer": "adamw", "lr": 1e-4, "betas": [0.9, 0.999], "weight_decay": 0.01,
+        # 10x the published 1e-4: a CPU run has ~1e3 steps, not the published run's ~1e5 (measured:
+        # action loss 0.39 vs 0.075 after 300 steps; docs/policies.md)
+        optim = {"optimizer": "adamw", "lr": 1e-3, "betas": [0.9, 0.999], "weight_decay": 0.01,
                  "schedule": "cosine", "warmup_steps": min(100, steps // 10)}
     else:
         raise ValueError(f"policy kind {kind!r}: expected gnm or nomad")

@@ -45,6 +45,25 @@ def test_cpu_sizes_are_small(size):
     assert 100_000 <= n <= 1_200_000
 
 
+def test_first_stage_stride_keeps_the_weights_and_quarters_the_feature_maps():
+    """nomad-cpu's stride-2 first stage: the same state dict (keys, shapes) as stride 1, so only the
+    computation changes; every later block sees half the height and width."""
+    one = build_policy(get_policy_config("nomad-cpu", first_stage_stride=1))
+    two = build_policy(get_policy_config("nomad-cpu"))
+    assert get_policy_config("nomad-cpu").first_stage_stride == 2
+    assert {k: v.shape for k, v in one.state_dict().items()} == {k: v.shape for k, v in two.state_dict().items()}
+    two.load_state_dict(one.state_dict(), strict=True)
+    x = torch.rand(1, 3, 48, 64)
+    sizes = {}
+    for name, model in (("one", one), ("two", two)):
+        net = model.vision_encoder.obs_encoder
+        h = net._swish(net._bn0(net._conv_stem(x)))  # the stem (its norm is a GroupNorm here)
+        sizes[name] = tuple(net._blocks[0](h).shape[-2:])
+    assert sizes == {"one": (24, 32), "two": (12, 16)}
+    with pytest.raises(ValueError, match="first_stage_stride 3"):
+        build_policy(get_policy_config("nomad-cpu", first_stage_stride=3))
+
+
 def test_tiny_forward_shapes():
     g = get_policy_config("gnm-tiny")
     gnm = build_policy(g)
