@@ -306,7 +306,27 @@ FULL = DemoProfile(
               "eval": 2100, "policies": 900, "report": 100},
 )
 
-PROFILES: dict[str, DemoProfile] = {p.name: p for p in (MINI, QUICK, FULL)}
+# The search for an arm that beats both baselines (copy-last, the mean frame) on the metrics that do
+# not reward blur: quick's world, base and budget, one seed, and the levers that fit its fork (the
+# sampler the arm is evaluated with, the context source, L). The learned latent is the same search
+# on another tokenizer: `--profile quick --set tokenizer.name=learned-vae` (docs/RESULTS.md).
+VARIANTS = replace(
+    QUICK,
+    name="variants",
+    description="quick's world and budget with the AR Forcing levers, one seed: the search for an arm that beats "
+                "copy-last and the mean frame (~35 min)",
+    arms=CORE_ARMS + (
+        ArmSpec("ar_L8_trailing4", AR + ("objective.len_traj_pred=8",), role="lever", eval_steps="trailing4",
+                label="AR Forcing L=8, evaluated with DDIM trailing4"),
+        ArmSpec("ar_L8_ctxnoise", AR + ("objective.len_traj_pred=8", "objective.context_noise_max_t=100",
+                                        "model.context_noise_embed=true"),
+                role="lever", label="AR Forcing L=8, context noise t<=100", eval_context_noise_t=50),
+        ArmSpec("ar_L16", AR + ("objective.len_traj_pred=16",), role="lever", label="AR Forcing L=16"),
+    ),
+    budget_s={**QUICK.budget_s, "arms": 800, "eval": 450},
+)
+
+PROFILES: dict[str, DemoProfile] = {p.name: p for p in (MINI, QUICK, FULL, VARIANTS)}
 STAGE_GROUPS = ("world", "tokenizer", "latents", "world_metrics", "pretrain", "arms", "eval", "policies", "report")
 
 

@@ -23,6 +23,9 @@ CDIT_SIZES: dict[str, dict] = {
     # "mini", patch 8: the embedded world's CPU base model (docs/RESULTS.md, base-model recipe; 1.12M params
     # at 32x32 pixels, 4 context frames, learn_sigma=False; meant for x0_residual=True).
     "CDiT-M/8": dict(depth=2, hidden_size=128, num_heads=4, patch_size=8),
+    # the same "mini" body at patch 2, for 8x8 latents (a learned 4x8x8 VAE latent of 32 px frames):
+    # 16 tokens per frame, as M/8 has on 32 px pixels
+    "CDiT-M/2": dict(depth=2, hidden_size=128, num_heads=4, patch_size=2),
     # Coarser patches of the small sizes: 64 tokens instead of 256 at 32x32 (about 4x cheaper on a CPU);
     # "Q" (depth 4, width 128) is the size the demo was first budgeted with (benchmarks/RESULTS.md, Demo).
     "CDiT-T/4": dict(depth=6, hidden_size=192, num_heads=3, patch_size=4),
