@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Extra evaluations over the trained runs of `arforcing demo --out runs/full --profile full` (seed 0):
 # AR Forcing and Self Forcing each under the other's sampler, 16 s open-loop planning (the paper's Self
-# Forcing table), GNM and NoMaD driving the closed loop, and pooled paired differences against AR Forcing
-# L=8 (the demo's summary pairs every arm with continued parallel only). Settings match the demo's
+# Forcing table) and pooled paired differences against AR Forcing L=8 (the demo's summary pairs every
+# arm with continued parallel only). Settings match the demo's
 # evaluation (seed 0, the same observations and noise). Usage: bash experiments/full_extras.sh
 # (DEMO=runs/full EXTRA=runs/full_extra ARF=arforcing PYTHON=python PLAN16_PAIRS=6 to change them).
 set -euo pipefail
@@ -33,14 +33,6 @@ plan16 parallel_s0 parallel ddim trailing2
 plan16 ar_L8_s0 ar_L8 ddim trailing2
 plan16 self_forcing_L8_s0 self_forcing renoise trailing4
 echo "samplers and 16 s planning done"
-# the navigation policies driving the closed loop (the demo's closed-loop settings)
-for kind in gnm nomad; do
-  for env in $ENVS; do
-    $A eval closed-loop --policy "$D/policies/$kind" --data "$D/data" --dataset "$env" --out "$X/closed_loop_$kind" \
-      --goals 2,4 --episodes 2 --execute 4 --budget-factor 2.0 --seed 0 --threads 1 --no-progress
-  done
-done
-echo "policies closed loop done"
 # pooled paired differences with the demo's statistics (seed 0)
 P="${PYTHON:-python} $(dirname "$0")/pooled_pairs.py"
 $P "$X/pairs_vs_ar_L8.json" ar_L8="$D/eval/ar_L8_s0" ar_scratch_L8="$D/eval/ar_scratch_L8_s0" ar_L4="$D/eval/ar_L4_s0" \
