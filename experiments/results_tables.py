@@ -1,0 +1,156 @@
+"""The markdown tables of docs/RESULTS.md, printed from a demo run's summary.json.
+
+    python experiments/results_tables.py DEMO_DIR [--mean-horizons 1,4,16]
+
+Prints, for the rollout mode:
+- arm - reference (continued parallel) per horizon, training environments pooled and held out, for
+  PSNR, SSIM and idm_action_error (bold: the 95% CI excludes zero);
+- every arm's means next to the baselines (PSNR / idm_action_error / idm_fd) at a few horizons;
+- the planning and closed-loop means per arm, and the policies' rows (the paper's 2 s table), if any.
+Labels are the arms' labels in summary.json. Numbers are rounded for reading; summary.json has them all.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+DIGITS = {"psnr": 2, "ssim": 3, "idm_action_error": 3}
+GROUPS = (("train_envs", "training environments pooled"), ("world_heldout", "held out (world_heldout)"))
+
+
+def _mode(summary: dict) -> str:
+    modes = next(iter(summary["visual"].values()))["train_envs"]
+    return next(m for m in modes if m.startswith("rollout"))
+
+
+def _signed(e: dict, d: int) -> str:
+    cell = f"{e['mean']:+.{d}f} [{e['ci_low']:+.{d}f}, {e['ci_high']:+.{d}f}]"
+    return f"**{e['mean']:+.{d}f}** [{e['ci_low']:+.{d}f}, {e['ci_high']:+.{d}f}]" if e.get("excludes_zero") else cell
+
+
+def label(summary: dict, arm: str) -> str:
+    return summary.get("arms", {}).get(arm, {}).get("label") or arm
+
+
+def difference_tables(summary: dict) -> str:
+    mode, ref = _mode(summary), summary["statistics"]["reference_arm"]
+    out = []
+    for group, title in GROUPS:
+        for metric, d in DIGITS.items():
+            rows, horizons = [], None
+            for key, block in summary["differences"].items():
+                per_h = block.get(group, {}).get(mode, {}).get(metric)
+                if not per_h or not key.endswith(f"-{ref}"):
+                    continue
+                horizons = [r["horizon_s"] for r in per_h]
+                rows.append(f"| {label(summary, key[: -len(ref) - 1])} | " + " | ".join(_signed(r, d) for r in per_h) + " |")
+            if rows:
+                out.append(f"{metric}, arm − {label(summary, ref)}, {title}\n")
+                out.append("| arm | " + " | ".join(f"{h:g} s" for h in horizons) + " |")
+                out.append("|---|" + "---|" * len(horizons))
+                out += rows + [""]
+    return "\n".join(out)
+
+
+def _mean_at(entry: dict | None, h: float, d: int) -> str:
+    for r in (entry or {}).get("per_horizon", []):
+        if r["horizon_s"] == h and r.get("mean") is not None:
+            return f"{r['mean']:.{d}f}"
+    return "—"
+
+
+def means_table(summary: dict, horizons: list[float]) -> str:
+    mode = _mode(summary)
+    out = []
+    for group, title in GROUPS:
+        out.append(f"Means, {title} (PSNR dB / idm_action_error / idm_fd, a set distance without CI):\n")
+        out.append("| stream | " + " | ".join(f"{h:g} s" for h in horizons) + " |")
+        out.append("|---|" + "---|" * len(horizons))
+        streams = [(label(summary, a), summary["visual"][a]) for a in summary["visual"]]
+        streams += [(b.replace("_", " "), summary["baselines"][b]) for b in ("copy_last", "mean_frame")]
+        for name, block in streams:
+            g = block.get(group, {}).get(mode, {})
+            cells = [f"{_mean_at(g.get('psnr'), h, 2)} / {_mean_at(g.get('idm_action_error'), h, 3)} / "
+                     f"{_mean_at(g.get('idm_fd'), h, 1)}" for h in horizons]
+            out.append(f"| {name} | " + " | ".join(cells) + " |")
+        first = next(iter(summary["visual"].values())).get(group, {}).get(mode, {})
+        out.append("| true future (action-error floor) | " + " | ".join(
+            f"— / {_mean_at(first.get('idm_action_floor'), h, 3)} / —" for h in horizons) + " |")
+        out.append("")
+    return "\n".join(out)
+
+
+def _task_means(block: dict, metrics: tuple[str, ...], group: str) -> list[tuple[str, str]]:
+    cells = []
+    for horizon, per_metric in block.get(group, {}).items():
+        parts = []
+        for m in metrics:
+            e = per_metric.get(m) if isinstance(per_metric, dict) else None
+            e = e.get("metrics", {}).get(m) if e is None and isinstance(per_metric, dict) and "metrics" in per_metric \
+                else e
+            parts.append("—" if not e or e.get("mean") is None else f"{e['mean']:.2f}")
+        cells.append((horizon, " / ".join(parts)))
+    return cells
+
+
+def planning_tables(summary: dict) -> str:
+    out = []
+    for key, metrics, title in (("planning", ("ate", "rpe"), "Open-loop planning, ATE / RPE (spacing units)"),
+                                ("closed_loop", ("success", "spl"), "Closed loop, success / SPL")):
+        block = summary.get(key, {})
+        if not block:
+            continue
+        out.append(f"{title}, per goal horizon:\n")
+        out.append("| arm | environment | " + " | ".join(f"{h} s" for h, _ in
+                                                          _task_means(next(iter(block.values())), metrics,
+                                                                      "train_envs")) + " |")
+        out.append("|---|---|" + "---|" * len(_task_means(next(iter(block.values())), metrics, "train_envs")))
+        for arm, per_group in block.items():
+            for group in per_group:
+                out.append(f"| {label(summary, arm)} | {group} | " +
+                           " | ".join(c for _, c in _task_means(per_group, metrics, group)) + " |")
+        out.append("")
+    return "\n".join(out)
+
+
+def policy_tables(summary: dict) -> str:
+    out = []
+    for key, metrics, title in (("policy_planning", ("ate", "rpe"), "The paper's 2 s table, ATE / RPE (spacing units)"),
+                                ("policy_closed_loop", ("success", "spl"), "Policies driving the closed loop, success / SPL")):
+        block = summary.get(key)
+        if not block:
+            continue
+        rows = block.get("rows", block)
+        envs = list(rows)
+        out.append(f"{title}:\n")
+        out.append("| row | goal | " + " | ".join(envs) + " |")
+        out.append("|---|---|" + "---|" * len(envs))
+        names = list(next(iter(rows.values())))
+        for name in names:
+            for horizon in rows[envs[0]][name]:
+                cells = []
+                for env in envs:
+                    m = rows[env].get(name, {}).get(horizon, {}).get("metrics", {})
+                    cells.append(" / ".join("—" if m.get(x, {}).get("mean") is None else f"{m[x]['mean']:.2f}"
+                                            for x in metrics))
+                out.append(f"| {name} | {horizon} s | " + " | ".join(cells) + " |")
+        out.append("")
+    return "\n".join(out)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("demo_dir")
+    ap.add_argument("--mean-horizons", default="1,4,16")
+    args = ap.parse_args()
+    summary = json.loads((Path(args.demo_dir) / "summary.json").read_text())
+    print(difference_tables(summary))
+    print(means_table(summary, [float(h) for h in args.mean_horizons.split(",")]))
+    print(planning_tables(summary))
+    print(policy_tables(summary))
+
+
+if __name__ == "__main__":
+    main()
