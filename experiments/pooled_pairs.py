@@ -2,7 +2,9 @@
 
 python experiments/pooled_pairs.py OUT.json REF_NAME=DIR NAME=DIR ... : every NAME minus REF_NAME (same observations and
 noise: the demo's evaluation is seeded by (seed, observation)), per environment and with the training
-environments pooled (arforcing.demo.summary.build_summary, seed 0, 2000 bootstrap replicates).
+environments pooled (arforcing.demo.summary.build_summary, bootstrap seed 0, 2000 replicates).
+NAME@SEED=DIR gives a run of another training seed (default 0): the runs of one name over several seeds
+are pooled the demo's way (seeds, then samples within each seed).
 """
 import json
 import sys
@@ -12,8 +14,11 @@ from arforcing.demo.summary import EvalRun, build_summary
 
 out = sys.argv[1]
 pairs = [a.split("=", 1) for a in sys.argv[2:]]
-ref = pairs[0][0]
-runs = [EvalRun(name, 0, Path(d)) for name, d in pairs]
+runs = []
+for key, d in pairs:
+    name, _, seed = key.partition("@")
+    runs.append(EvalRun(name, int(seed or 0), Path(d)))
+ref = runs[0].arm
 train = ["world_office", "world_warehouse", "world_garden"]
 groups = {e: [e] for e in train + ["world_heldout"]}
 groups["train_envs"] = train

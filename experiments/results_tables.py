@@ -140,15 +140,36 @@ def policy_tables(summary: dict) -> str:
     return "\n".join(out)
 
 
+def planning_power(summary: dict, spacing_m: float) -> str:
+    """The ATE difference the planning pairs detect (80% power, two-sided 5%), from each paired difference's
+    CI: SD ~ (ci_high - ci_low) / (2 x 1.96) x sqrt(n), detectable = (1.96 + 0.84) x SD / sqrt(n)."""
+    out = ["Planning power (training environments pooled; spacing units, and metres at the mean spacing "
+           f"{spacing_m:.3f} m):\n", "| difference | goal | n pairs | SD of paired ATE differences | detectable (80% power) |",
+           "|---|---|---|---|---|"]
+    for key, block in summary.get("planning_differences", {}).items():
+        for horizon, per_metric in block.get("train_envs", {}).items():
+            e = per_metric.get("ate") if isinstance(per_metric, dict) else None
+            if not e or e.get("ci_low") is None:
+                continue
+            n = e["n"]
+            sd = (e["ci_high"] - e["ci_low"]) / (2 * 1.96) * n ** 0.5
+            det = 2.80 * sd / n ** 0.5
+            out.append(f"| {key} | {horizon} s | {n} | {sd:.2f} ({sd * spacing_m:.2f} m) | {det:.2f} ({det * spacing_m:.2f} m) |")
+    return "\n".join(out + [""])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("demo_dir")
     ap.add_argument("--mean-horizons", default="1,4,16")
+    ap.add_argument("--spacing", type=float, default=(0.25 + 0.32 + 0.28) / 3,
+                    help="metres per spacing unit for the power table (default: the world's training envs' mean)")
     args = ap.parse_args()
     summary = json.loads((Path(args.demo_dir) / "summary.json").read_text())
     print(difference_tables(summary))
     print(means_table(summary, [float(h) for h in args.mean_horizons.split(",")]))
     print(planning_tables(summary))
+    print(planning_power(summary, args.spacing))
     print(policy_tables(summary))
 
 
