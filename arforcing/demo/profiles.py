@@ -30,8 +30,9 @@ benchmarks/RESULTS.md):
     total             126        14 / 14           891         875 / 872       7161        7511 / 7009
 
 On the current protocol (NWM-style base, `trailing2`, world metrics, policies), on an idle VM (wall / CPU, s):
-    quick: world 27/26, latents 10/9, world_metrics 51/51, pretrain 247/246, arms 219/218, eval 154/155,
-           report 40/40; 748 s of stages (`make demo` 12 min 35 s after set-up).
+    quick: world 20/20, latents 9/9, world_metrics 51/50, pretrain 288/268, arms 223/218, eval 144/141,
+           report 50/34; 785 s of stages (a clean-clone `make demo`: 16 min 7 s with the install, sharing
+           the VM with `full`; on an idle VM 748 s of stages).
     full:  world 61/60, latents 20/19, world_metrics 101/100, pretrain 301/290, arms 2219/2167,
            eval 2085/2082, policies 406/401, report 129/127; 5,322 s (1 h 29 min).
 
