@@ -5,7 +5,7 @@
 # arm with continued parallel only). Settings match the demo's
 # evaluation (seed 0, the same observations and noise). Usage: bash experiments/full_extras.sh
 # (DEMO=runs/full EXTRA=runs/full_extra ARF=arforcing PYTHON=python PLAN16_PAIRS=6 CLOSED_EPISODES=10 to change
-# them; ONLY=closed10 runs the 10-episode closed loop and its pairs alone).
+# them; ONLY=closed10 runs the 10-episode closed loop and its pairs alone, ONLY=extras all the rest).
 set -euo pipefail
 A=${ARF:-arforcing}
 D=${DEMO:-runs/full}
@@ -43,6 +43,7 @@ if [ "${ONLY:-}" != closed10 ]; then
   $P "$X/pairs_sf_vs_ar_renoise.json" ar_L8_renoise="$X/ar_L8_renoise" self_forcing_L8="$D/eval/self_forcing_L8_s0"
   $P "$X/pairs_plan16.json" ar_L8="$X/plan16_ar_L8" parallel="$X/plan16_parallel" self_forcing="$X/plan16_self_forcing"
 fi
+[ "${ONLY:-}" = extras ] && exit 0
 # closed loop with 10 episodes per environment, goal distance and seed (the demo's settings otherwise):
 # continued parallel and AR Forcing L=8, 3 seeds
 for arm in parallel ar_L8; do
