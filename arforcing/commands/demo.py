@@ -1,4 +1,4 @@
-"""`arforcing demo --out DIR [--profile quick|full|mini] [--seeds N] [--set key=value ...]`.
+"""`arforcing demo --out DIR [--profile quick|full|variants|mini] [--seeds N] [--set key=value ...]`.
 
 Runs the whole experiment on the embedded world (see arforcing/demo/pipeline.py); re-running the
 same command skips the finished stages and resumes an interrupted one.

@@ -33,8 +33,9 @@ On the current protocol (NWM-style base, `trailing2`, world metrics, policies), 
     quick: world 20/20, latents 9/9, world_metrics 51/50, pretrain 288/268, arms 223/218, eval 144/141,
            report 50/34; 785 s of stages (a clean-clone `make demo`: 16 min 7 s with the install, sharing
            the VM with `full`; on an idle VM 748 s of stages).
-    full:  world 61/60, latents 20/19, world_metrics 101/100, pretrain 301/290, arms 2219/2167,
-           eval 2085/2082, policies 406/401, report 129/127; 5,322 s (1 h 29 min).
+    full:  world 54/45, latents 28/19, world_metrics 77/70, pretrain 309/272, arms 1841/1786,
+           eval 1723/1667, policies 622/574 (1,000 policy steps each); 4,653 s before the report
+           (1 h 18 min), sharing the VM with one other job. The previous VM: 5,322 s with 400 policy steps.
 
 (+ ~4 s of start-up per invocation. Under load ~8 from other jobs mini took 33 s. full's pretraining
 shared the VM with another job, hence its wall > CPU; on an idle VM full needs about its CPU time.)
@@ -292,11 +293,11 @@ FULL = DemoProfile(
     arms=FULL_CORE_ARMS + FULL_EXTRA_ARMS,
     # Planning power at this budget: one planning pair at 2, 4 and 8 s costs ~4.4 CPU-s with 32
     # candidates and a closed-loop episode ~3 CPU-s, so planning the three arms that decide the
-    # question on 4 pairs per environment (x 4 environments x 3 seeds = 48 pairs per arm and
-    # horizon) and 2 episodes per environment and goal distance costs ~1,100 CPU-s. With the old
-    # protocol's SD of paired ATE differences at 4 s (~2 m), 48 pairs detect a difference of
-    # (1.96 + 0.84) * 2.0 / sqrt(48) = 0.81 m at 80% power and alpha 0.05; detecting 0.3 m needs
-    # ~350 pairs (~7 CPU-h of planning), which does not fit 2 h.
+    # question on 4 pairs per environment (x 3 training environments x 3 seeds = 36 pairs per arm
+    # and horizon, plus 12 held out) and 2 episodes per environment and goal distance costs ~1,100
+    # CPU-s. Measured SD of paired ATE differences at 4 s: 1.7 spacing units (~0.48 m), so 36 pairs
+    # detect (1.96 + 0.84) * 1.7 / sqrt(36) = 0.78 units ~ 0.22 m at 80% power and alpha 0.05
+    # (docs/RESULTS.md, `experiments/results_tables.py`); at 8 s, 27 pairs detect ~0.55 m.
     eval=EvalSpec(samples=16, video_samples=1, plan_horizons_s=(2, 4, 8), plan_samples=4, plan_candidates=32,
                   closed_loop_goals_s=(2, 4), closed_loop_episodes=2,
                   plan_arms=("parallel", "ar_L8", "ar_L8_sampler"), policy_steps=1000),
