@@ -34,8 +34,8 @@ On the current protocol (NWM-style base, `trailing2`, world metrics, policies), 
            report 50/34; 785 s of stages (a clean-clone `make demo`: 16 min 7 s with the install, sharing
            the VM with `full`; on an idle VM 748 s of stages).
     full:  world 54/45, latents 28/19, world_metrics 77/70, pretrain 309/272, arms 1841/1786,
-           eval 1723/1667, policies 622/574 (1,000 policy steps each); 4,653 s before the report
-           (1 h 18 min), sharing the VM with one other job. The previous VM: 5,322 s with 400 policy steps.
+           eval 1723/1667, policies 622/574 (1,000 policy steps each), report 201/133; 4,854 s
+           (1 h 21 min), sharing the VM with other jobs. The previous VM: 5,322 s with 400 policy steps.
 
 (+ ~4 s of start-up per invocation. Under load ~8 from other jobs mini took 33 s. full's pretraining
 shared the VM with another job, hence its wall > CPU; on an idle VM full needs about its CPU time.)
