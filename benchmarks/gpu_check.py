@@ -14,10 +14,12 @@ the others; the JSON is rewritten after every section, so a run cut short keeps 
   224 px context images through the SD-VAE tokenizer (weights from the local Hugging Face cache
   when present, else SD-VAE's architecture with random weights saved to a local directory and
   loaded from there), with DDIM-10 and DDPM-250, in bf16 autocast.
+- `policies`: one training step (loss, backward, AdamW) of the published GNM and NoMaD sizes at
+  batch 32 (benchmarks/policy_steps.py), fp32: step time and samples/s.
 - `vs_nwm`: the rows of benchmarks/vs_nwm.py when --nwm-src is given.
 
 `--dry-run` runs the same code paths on CPU at tiny sizes (CDiT-N/2, 4x4 latents, 1 timed step,
-DDIM-2 / DDPM-3 frames, gloo instead of nccl, a 4-level VAE at 32 px); CI runs it
+DDIM-2 / DDPM-3 frames, gloo instead of nccl, a 4-level VAE at 32 px, the tiny policies); CI runs it
 (tests/integration/test_gpu_check.py).
 Without --dry-run it refuses to start unless CUDA is available. Budget: the sections are sized for
 an H100 to finish in about 5 minutes; one that would start after --budget-s is skipped.
@@ -47,9 +49,9 @@ from arforcing.utils.io import atomic_write_json  # noqa: E402
 
 PEAK_BF16_TFLOPS = {"H100": 989.0, "H200": 989.0, "A100": 312.0, "L40S": 362.0}  # dense, SXM parts
 FULL = dict(model="CDiT-XL/2", latent=28, batch=8, goals=4, warmup=2, steps=5, vae="sd", device="cuda",
-            samplers=(("ddim", 10), ("ddpm", 250)))
+            samplers=(("ddim", 10), ("ddpm", 250)), policies=("gnm", "nomad"), policy_batch=32)
 TINY = dict(model="CDiT-N/2", latent=4, batch=2, goals=2, warmup=0, steps=1, vae="tiny", device="cpu",
-            samplers=(("ddim", 2), ("ddpm", 3)))
+            samplers=(("ddim", 2), ("ddpm", 3)), policies=("gnm-tiny", "nomad-tiny"), policy_batch=2)
 
 
 def peak_tflops(override: float | None) -> float | None:
@@ -216,6 +218,24 @@ def _sync() -> None:
         torch.cuda.synchronize()
 
 
+# ------------------------------------------------------------------------------------- policies
+def policy_section(sizes: dict) -> dict:
+    from policy_steps import time_steps
+
+    from arforcing.policies.registry import build_policy, count_parameters, get_policy_config
+
+    rows = {}
+    for name in sizes["policies"]:
+        config = get_policy_config(name)
+        b = sizes["policy_batch"]
+        _, wall = time_steps(config, b, sizes["steps"], device=sizes["device"])
+        rows[name] = {"parameters": count_parameters(build_policy(config)), "batch": b, "step_s": wall,
+                      "samples_per_s": b / wall,
+                      "peak_memory_gb": (torch.cuda.max_memory_allocated() / 2**30 if torch.cuda.is_available()
+                                         and sizes["device"] == "cuda" else None)}
+    return {"rows": rows}
+
+
 # ------------------------------------------------------------------------------------- vs NWM
 def vs_nwm_section(nwm_src: str, dry_run: bool, timeout: float) -> dict:
     cmd = [sys.executable, str(HERE / "vs_nwm.py"), "--nwm-src", nwm_src, "--json"]
@@ -253,7 +273,8 @@ def main(argv=None) -> int:
     sections = [("train_parallel", lambda: train_section(sizes, "parallel", peak)),
                 ("train_ar_forcing_L4", lambda: train_section(sizes, "ar_forcing", peak)),
                 ("fsdp_one_gpu", lambda: fsdp_section(sizes, peak)),
-                ("import_nwm_rollout", lambda: import_rollout_section(sizes))]
+                ("import_nwm_rollout", lambda: import_rollout_section(sizes)),
+                ("policies", lambda: policy_section(sizes))]
     if args.nwm_src:
         sections.append(("vs_nwm", lambda: vs_nwm_section(args.nwm_src, args.dry_run,
                                                           args.budget_s - (time.perf_counter() - start))))

@@ -19,7 +19,7 @@ def test_dry_run_writes_every_section(tmp_path, capsys):
     report = json.loads(out.read_text())
     assert report["dry_run"] is True and report["gpu"] is None
     sections = report["sections"]
-    assert list(sections) == ["train_parallel", "train_ar_forcing_L4", "fsdp_one_gpu", "import_nwm_rollout"]
+    assert list(sections) == ["train_parallel", "train_ar_forcing_L4", "fsdp_one_gpu", "import_nwm_rollout", "policies"]
     assert all(s["status"] == "ok" for s in sections.values()), {k: s.get("error") for k, s in sections.items()}
     for name in ("train_parallel", "train_ar_forcing_L4", "fsdp_one_gpu"):
         s = sections[name]
@@ -34,6 +34,9 @@ def test_dry_run_writes_every_section(tmp_path, capsys):
     roll = sections["import_nwm_rollout"]
     assert roll["weights_equal_after_import"] is True and roll["frame_shape"] == [1, 3, 32, 32]
     assert roll["frame_s_ddim2"] > 0 and roll["frame_s_ddpm3"] > 0 and "random weights" in roll["vae"]
+    policies = sections["policies"]["rows"]
+    assert set(policies) == {"gnm-tiny", "nomad-tiny"}
+    assert all(r["step_s"] > 0 and r["samples_per_s"] > 0 and r["parameters"] > 0 for r in policies.values())
 
 
 def test_refuses_a_real_run_without_cuda(tmp_path, capsys):
