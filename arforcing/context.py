@@ -52,7 +52,7 @@ class ContextUpdate:
               generator: GeneratorLike = None, levels: Callable[[], torch.Tensor] | None = None
               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(frame', level (B,), clean) for a generated `frame` (B, C, H, W): `clean` is frame' before
-        the context noise (after the round trip). No gradient flows through them.
+        the context noise (after the round trip), None when no noise was drawn. No gradient flows.
 
         levels: draws per-frame noise levels (B,) after the round trip (training's U{0..max});
             without it every frame gets `noise_t`.
@@ -72,10 +72,10 @@ class ContextUpdate:
                     raise ValueError("context noise needs the training diffusion (its noise table)")
                 t = levels.to(new.device)
                 noised = diffusion.q_sample(new, t, noise=randn_like(new, generator))
-                clean = new
-                new = torch.where((t > 0).view(-1, *([1] * (new.ndim - 1))), noised, new)  # 0 = left clean
-                return new, levels, clean
-        return new, levels, new
+                clean, new = new, torch.where((t > 0).view(-1, *([1] * (new.ndim - 1))), noised, new)  # 0 = clean
+            else:
+                clean = None
+        return new, levels, clean
 
 
 def pixel_roundtrip(tokenizer: Any, latents: torch.Tensor, generator: GeneratorLike) -> torch.Tensor:
@@ -131,8 +131,11 @@ class ContextWindow:
                              f"got {tuple(residual_frame.shape)}")
         self.frames = frames
         self.levels = levels
-        self._residual_given = residual_frame is not None
-        self.residual_frame = frames[:, -1] if residual_frame is None else residual_frame
+        self._clean_last = residual_frame  # None: frames[:, -1] is clean
+
+    @property
+    def residual_frame(self) -> torch.Tensor:
+        return self.frames[:, -1] if self._clean_last is None else self._clean_last
 
     @classmethod
     def ground_truth(cls, frames: torch.Tensor, noise_levels: bool = False) -> "ContextWindow":
@@ -161,6 +164,6 @@ class ContextWindow:
         kwargs = {"x_cond": self.frames}
         if self.levels is not None:
             kwargs[noise_kwarg] = self.levels
-        if residual and self._residual_given:
-            kwargs["last_frame"] = self.residual_frame
+        if residual and self._clean_last is not None:
+            kwargs["last_frame"] = self._clean_last
         return kwargs

@@ -83,15 +83,11 @@ def means_table(summary: dict, horizons: list[float]) -> str:
 
 
 def _task_means(block: dict, metrics: tuple[str, ...], group: str) -> list[tuple[str, str]]:
+    """[(goal horizon, "m1 / m2")] of one arm's {group: {horizon: {metric: entry}}}."""
     cells = []
     for horizon, per_metric in block.get(group, {}).items():
-        parts = []
-        for m in metrics:
-            e = per_metric.get(m) if isinstance(per_metric, dict) else None
-            e = e.get("metrics", {}).get(m) if e is None and isinstance(per_metric, dict) and "metrics" in per_metric \
-                else e
-            parts.append("—" if not e or e.get("mean") is None else f"{e['mean']:.2f}")
-        cells.append((horizon, " / ".join(parts)))
+        parts = [per_metric.get(m) for m in metrics]
+        cells.append((horizon, " / ".join("—" if not e or e.get("mean") is None else f"{e['mean']:.2f}" for e in parts)))
     return cells
 
 
@@ -102,11 +98,10 @@ def planning_tables(summary: dict) -> str:
         block = summary.get(key, {})
         if not block:
             continue
+        horizons = [h for h, _ in _task_means(next(iter(block.values())), metrics, "train_envs")]
         out.append(f"{title}, per goal horizon:\n")
-        out.append("| arm | environment | " + " | ".join(f"{h} s" for h, _ in
-                                                          _task_means(next(iter(block.values())), metrics,
-                                                                      "train_envs")) + " |")
-        out.append("|---|---|" + "---|" * len(_task_means(next(iter(block.values())), metrics, "train_envs")))
+        out.append("| arm | environment | " + " | ".join(f"{h} s" for h in horizons) + " |")
+        out.append("|---|---|" + "---|" * len(horizons))
         for arm, per_group in block.items():
             for group in per_group:
                 out.append(f"| {label(summary, arm)} | {group} | " +
