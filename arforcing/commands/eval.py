@@ -99,6 +99,9 @@ def _register_visual(sub) -> None:
     v.add_argument("--world-metrics", default=None, metavar="DIR",
                    help="metric models of this world (`arforcing metrics train`): adds IDM action error (and its "
                         "floor on the true future) and feature-space Frechet/kernel distances per horizon (rollout)")
+    v.add_argument("--no-action-response", action="store_true",
+                   help="rollout mode: skip the counterfactual rollouts (mirrored and zero motion from the same "
+                        "context and noise) that score whether the model follows its actions; they triple the cost")
     v.add_argument("--n-boot", type=int, default=2000, help="bootstrap resamples")
     v.add_argument("--save-images", action="store_true", help="write PNGs of generated and ground-truth frames")
     v.add_argument("--video-samples", type=int, default=2, help="observations kept for the report's videos")
@@ -137,7 +140,7 @@ def run_visual(args: argparse.Namespace) -> int:
         index_stride=args.index_stride, max_samples=args.max_samples, actions=args.actions, n_boot=args.n_boot,
         save_images=args.save_images, video_samples=args.video_samples, strict_metrics=args.strict_metrics,
         mean_frame_from=tuple(d.strip() for d in args.mean_frame_from.split(",") if d.strip()),
-        world_metrics=args.world_metrics,
+        world_metrics=args.world_metrics, action_response=not args.no_action_response,
         weights=MetricWeights(args.alexnet_weights, args.inception_weights, args.dreamsim_cache))
     from arforcing.models.hub import model_dir
 

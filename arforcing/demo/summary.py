@@ -25,6 +25,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from arforcing.demo.action_following import action_following
 from arforcing.evaluation.stats import Interval, difference_entry, hierarchical_bootstrap
 from arforcing.metrics import METRICS
 
@@ -281,6 +282,7 @@ def build_summary(runs: Sequence[EvalRun], env_groups: dict[str, list[str]], *, 
     results, baselines, diffs, vs_base = b.visual()
     plan, plan_diffs = b._trajectory("plan", ("frames", "index"), PLAN_HIGHER, "frames")
     closed, closed_diffs = b._trajectory("closed_loop", ("goal_frames", "index"), CLOSED_HIGHER, "goal_frames")
+    following = action_following(b.loaded, b.seeds_of, env_groups, vs_base, seed=seed, n_boot=n_boot)
     return {
         "schema": SCHEMA,
         **(extra or {}),
@@ -295,6 +297,7 @@ def build_summary(runs: Sequence[EvalRun], env_groups: dict[str, list[str]], *, 
         "baselines": baselines,
         "differences": diffs,
         "vs_baselines": vs_base,
+        "action_following": following,
         "planning": plan,
         "planning_differences": plan_diffs,
         "closed_loop": closed,

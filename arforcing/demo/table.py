@@ -90,6 +90,18 @@ def format_summary(summary: dict, metrics: Sequence[str] = TABLE_METRICS, groups
                     continue
                 better = "higher" if METRICS[metric].higher_is_better else "lower"
                 out.append(_format_grid(f"{group} / {mode} / {metric} ({better} is better)", horizons, rows))
+    following = summary.get("action_following", {})
+    for group in groups:
+        for mode, entry in following.get("groups", {}).get(group, {}).items():
+            rows = []
+            for arm, e in entry["arms"].items():
+                verdict = "passes" if e["gate"]["passes"] else "fails"
+                rows.append((f"{arm} (gate {verdict})", [_diff_cell(x) for x in e["response"]["mirrored"]["response_turning"]]))
+            if entry.get("world"):
+                rows.append(("[world re-render]", [_diff_cell(x) for x in entry["world"]["mirrored"]["response_turning"]]))
+            if rows:
+                out.append(_format_grid(f"{group} / {mode} / action following: PSNR(true) - PSNR(mirrored) on turning "
+                                        "observations (dB; 0 = ignores its action)", entry["horizons_s"], rows))
     if absent:
         out.append("absent metrics (weights not available offline, reported as absent, never as 0): "
                    + "; ".join(f"{k}: {v}" for k, v in absent.items()))

@@ -28,6 +28,7 @@ import torch
 
 from arforcing.data.format import DatasetPaths
 from arforcing.data.registry import get_dataset
+from arforcing.evaluation import action_response as ar
 from arforcing.evaluation import visual_results as vr
 from arforcing.evaluation.baselines import BASELINE_LABELS, copy_last, parse_baselines, pooled_mean_frame
 from arforcing.evaluation.sharding import current_shard
@@ -87,6 +88,9 @@ class VisualEvalConfig:
     mean_frame_from: tuple[str, ...] = ()
     strict_metrics: bool = False  # a metric without weights is an error instead of being skipped
     world_metrics: str | None = None  # dir of `arforcing metrics train` models: IDM action error, feature distances
+    # rollout mode: also roll out mirrored and zero-motion actions from the same context and noise
+    # (evaluation.action_response); triples the rollout cost
+    action_response: bool = True
     weights: MetricWeights = field(default_factory=MetricWeights)
 
     def goals(self) -> int:
@@ -148,6 +152,17 @@ class _Evaluator:
             from arforcing.evaluation.visual_world_metrics import RolloutWorldMetrics
 
             self.world = RolloutWorldMetrics(cfg.world_metrics, cfg, self.plan, self.spec, predictor.image_size)
+        self.response, self.response_skipped = None, None
+        if not cfg.action_response:
+            self.response_skipped = "turned off (action_response = False)"
+        elif self.plan.mode != "rollout":
+            self.response_skipped = "rollout mode only"
+        elif cfg.actions != "train":
+            self.response_skipped = (f"the {cfg.actions!r} actions are not the true step motion, so there is no "
+                                     "motion to mirror; use --actions train")
+        else:
+            render, why = ar.world_path_renderer(cfg.root, cfg.dataset, self.trajs, self.plan, predictor.image_size)
+            self.response = ar.ActionResponse(self.spec, [s - 1 for s in self.plan.steps], render, why)
 
     def _check_resolution(self) -> None:
         width, height = frame_size(next(iter(self.trajs.values())))
@@ -230,13 +245,45 @@ class _Evaluator:
             arrays["feat/copy_last"] = self.suite.fid_features(copy_last(batch.x_cond))
         if self.world is not None:
             arrays.update(self.world.batch_arrays(batch, self.builder, pred, prev, self.mean_frame, self.baselines))
-        self._save_examples(batch, pred, all_steps, video_uids)
+        counterfactual_videos = {}
+        if self.response is not None:
+            arrays.update(self.response.batch_arrays(self._rollout_fn(batch), self._expanded(batch.x_cond),
+                                                     self._expanded(batch.y), pred, batch.targets, batch.observations))
+            if all_steps is not None:
+                counterfactual_videos = self._counterfactual_videos(batch, video_uids)
+        self._save_examples(batch, pred, all_steps, video_uids, counterfactual_videos)
         arrays = {k: np.asarray(v) for k, v in arrays.items()}
         self.store.add({uid: {k: v[i] for k, v in arrays.items()} for i, uid in enumerate(uids)})
 
+    def _expanded(self, t: torch.Tensor) -> torch.Tensor:
+        return t.repeat_interleave(self.goals, dim=0)
+
+    def _keys(self, observations) -> list[str]:
+        return [f"{o.uid}|g{j}" for o in observations for j in range(self.goals)]
+
+    def _rollout_fn(self, batch: EvalBatch, keep: Sequence[int] | None | str = "scored"):
+        """A rollout from the batch's context with the true rollout's noise (fresh generators, same seeds)."""
+        steps = [s - 1 for s in self.plan.steps] if keep == "scored" else keep
+        keys = self._keys(batch.observations)
+        return lambda x, y: self.p.rollout(x, y, batch.rel_t, sample_generators(self.cfg.seed, keys), steps)
+
+    def _counterfactual_videos(self, batch: EvalBatch, video_uids: set[str]) -> dict[str, dict[str, np.ndarray]]:
+        """uid -> {counterfactual: every rollout step of goal 0 (uint8)} for the report's videos."""
+        out: dict[str, dict[str, np.ndarray]] = {}
+        for i, o in enumerate(batch.observations):
+            if o.uid not in video_uids:
+                continue
+            one = EvalBatch([o], batch.x_cond[i : i + 1], batch.targets[i : i + 1], batch.y[i : i + 1], batch.rel_t)
+            fn = self._rollout_fn(one, keep=None)
+            x, y = self._expanded(one.x_cond), self._expanded(one.y)
+            out[o.uid] = {f"model_{kind}": _uint8_hwc(fn(x, ar.counterfactual_actions(y, kind, self.spec))[0])
+                          for kind in ar.COUNTERFACTUALS}
+        return out
+
     def _save_examples(self, batch: EvalBatch, pred: torch.Tensor, all_steps: torch.Tensor | None,
-                       video_uids: set[str]) -> None:
-        """Keep context, GT and goal-0 predictions of the chosen observations (uint8) for the report."""
+                       video_uids: set[str], counterfactual_videos: dict | None = None) -> None:
+        """Keep context, GT and goal-0 predictions of the chosen observations (uint8) for the report
+        (and, in rollout mode with action response, the goal-0 rollouts under the counterfactual actions)."""
         for i, o in enumerate(batch.observations):
             if o.uid in video_uids:
                 if all_steps is not None:
@@ -250,7 +297,8 @@ class _Evaluator:
                 path.parent.mkdir(parents=True, exist_ok=True)
                 with atomic_path(path) as tmp, open(tmp, "wb") as f:
                     np.savez(f, uid=np.array(o.uid), context=_uint8_hwc(batch.x_cond[i]), gt=_uint8_hwc(frames),
-                             model=_uint8_hwc(model), labels=np.array(labels))
+                             model=_uint8_hwc(model), labels=np.array(labels),
+                             **(counterfactual_videos or {}).get(o.uid, {}))
             if self.cfg.save_images:
                 from PIL import Image
 
@@ -309,6 +357,11 @@ class _Evaluator:
             for stream, extra in self.world.set_results(merged, self.streams, self.mean_frame, plan.horizons_s).items():
                 results[stream].update(extra)
         models = {vr.MODEL: {"kind": "model", **self.p.identity(), "results": results[vr.MODEL]}}
+        response = {"skipped": self.response_skipped}
+        if self.response is not None:
+            response = {**self.response.describe(),
+                        **ar.results(merged, plan.horizons_s, seed=cfg.seed, n_boot=cfg.n_boot),
+                        "per_sample": ar.per_sample(merged)}
         for base in self.baselines:
             entry = {"kind": "baseline", "label": BASELINE_LABELS[base], "results": results[base]}
             if base == "mean_frame":
@@ -337,6 +390,7 @@ class _Evaluator:
             "skipped_metrics": dict(self.suite.skipped),
             "models": models,
             "comparisons": comparisons,
+            "action_response": response,
             "seeds": {"sample_seed": cfg.seed, "bootstrap_seed": cfg.seed, "n_boot": cfg.n_boot,
                       "per_sample_generators": "sha256(seed|uid|g<goal>[|<horizon>s]) -> torch.Generator"},
             "config": {**asdict(cfg), "goals_per_obs": self.goals},

@@ -118,6 +118,41 @@ def _task_table(summary: dict, means: dict, diffs: dict, title: str, css: str) -
             f'</th></tr>{"".join(rows)}</table>')
 
 
+def _following_block(summary: dict) -> str:
+    """Does each arm follow its actions? The counterfactual response per horizon, the world's beside it."""
+    following = summary.get("action_following", {})
+    parts = []
+    for group, modes in following.get("groups", {}).items():
+        for mode, entry in modes.items():
+            horizons = entry.get("horizons_s") or []
+            head = "".join(f"<th>{h:g} s</th>" for h in horizons)
+            rows = []
+            for name, resp, verdict in [*((_label(summary, a), e["response"], e["gate"]) for a, e in entry["arms"].items()),
+                                         ("the world, re-rendered", entry.get("world"), None)]:
+                if not resp:
+                    continue
+                for key, what in (("response_turning", "mirrored, turning"), ("response_all", "mirrored, all")):
+                    cells = "".join(_interval(r, signed=True) for r in resp["mirrored"][key])
+                    rows.append(f'<tr><td class="label">{_esc(name)}</td><td class="label">{what}</td>{cells}</tr>')
+                cells = "".join(_interval(r, signed=True) for r in resp["zero"]["response_all"])
+                rows.append(f'<tr><td class="label">{_esc(name)}</td><td class="label">zero motion, all</td>{cells}</tr>')
+                cells = "".join(f"<td>{o['mean']:.4f} / {c['mean']:.4f}</td>" if o["mean"] is not None else
+                                '<td class="absent">absent</td>'
+                                for o, c in zip(resp["mirrored"]["output_difference"], resp["frame_change"]))
+                gate = "" if verdict is None else (" · gate " + ("passes" if verdict["passes"] else "fails"))
+                rows.append(f'<tr><td class="label">{_esc(name)}</td><td class="label">|true − mirrored| / '
+                            f'|true − last frame|{gate}</td>{cells}</tr>')
+            parts.append(f'<h3 id="following-{_esc(group)}-{_esc(mode)}">Action following · {_esc(group)} · '
+                         f'{_esc(mode)}</h3><table class="summary-following"><tr><th class="label">model</th>'
+                         f'<th class="label">PSNR(true actions) − PSNR(counterfactual), dB [95% CI]</th>{head}</tr>'
+                         f'{"".join(rows)}</table>')
+    if parts:
+        parts.insert(0, '<p class="note">Each model is rolled out from the same context with the same noise under '
+                        'the true actions, mirrored actions (a left turn becomes a right turn) and no motion. 0 dB: '
+                        'the frames do not depend on the action. Turning: |Σ dyaw| &gt; 0.3 rad by that horizon.</p>')
+    return "".join(parts)
+
+
 def summary_section(summary: dict) -> str:
     """HTML for a demo summary.json (see arforcing.demo.summary); "" when it holds no results."""
     visual = summary.get("visual", {})
@@ -135,6 +170,7 @@ def summary_section(summary: dict) -> str:
     ]
     for note in summary.get("notes", []):
         parts.append(f'<p class="note">{_esc(note)}</p>')
+    parts.append(_following_block(summary))
     for env in envs:
         for mode, per_metric in any_arm[env].items():
             first = next((e for e in per_metric.values() if e.get("status") == "ok"), None)
