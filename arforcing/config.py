@@ -41,6 +41,8 @@ class ModelConfig:
     context_noise_embed: bool = False
     # x0 = last context frame + network output (no parameters; needs diffusion.parameterization = x0)
     x0_residual: bool = False
+    # actions are multiplied by this before NWM's sinusoidal embedding (1 = NWM's function)
+    action_scale: float = 1.0
 
     def options(self) -> dict:
         """The CDiT constructor arguments besides the size's architecture."""
@@ -70,6 +72,9 @@ class DataConfig:
     goals_per_obs: int = 4  # parallel: targets per context
     min_goal: int = -64  # parallel: target offsets in [min_goal, max_goal]
     max_goal: int = 64
+    # parallel: the share of targets drawn at offset +1 (the rollout's transition) instead of uniformly
+    # from [min_goal, max_goal]; 0 = NWM's sampling
+    next_frame_share: float = 0.0
     traj_stride: int = 1  # spacing of the context end times enumerated per trajectory
     skip_short: bool = False  # leave out (and log) trajectories too short for any sample
     cache_frames: int = 0  # decoded JPEG frames kept per process (on-the-fly encoding only)
@@ -426,6 +431,10 @@ def _validate(cfg: Config) -> None:
         raise ConfigError(f"train.eval_every = {cfg.train.eval_every}: expected 0 (off) or a positive number of steps")
     if not 0.0 <= cfg.ema.decay <= 1.0:
         raise ConfigError(f"ema.decay = {cfg.ema.decay}: expected a value in [0, 1]")
+    if not 0.0 <= cfg.data.next_frame_share <= 1.0:
+        raise ConfigError(f"data.next_frame_share = {cfg.data.next_frame_share}: expected a share in [0, 1]")
+    if not 0.0 < cfg.model.action_scale < float("inf"):
+        raise ConfigError(f"model.action_scale = {cfg.model.action_scale}: expected a finite number > 0")
     if len(cfg.optim.betas) != 2:
         raise ConfigError(f"optim.betas = {cfg.optim.betas}: expected two values")
     cfg.objective.validate(cfg)

@@ -135,14 +135,17 @@ class ParallelSamples(_Samples):
 
     def __init__(self, source, spec: DatasetSpec, names: Sequence[str], *, context_size: int = 4,
                  goals_per_obs: int = 4, min_dist: int = -64, max_dist: int = 64, len_traj_pred: int = 64,
-                 traj_stride: int = 1, seed: int = 0, skip_short: bool = False,
+                 traj_stride: int = 1, seed: int = 0, skip_short: bool = False, next_frame_share: float = 0.0,
                  log: Callable[[str], None] = _stderr):
         super().__init__(source, spec, context_size, seed)
         if goals_per_obs < 1 or min_dist > max_dist:
             raise ValueError(f"goals_per_obs >= 1 and min_dist <= max_dist expected; got {goals_per_obs}, "
                              f"[{min_dist}, {max_dist}]")
+        if not 0.0 <= next_frame_share <= 1.0:
+            raise ValueError(f"next_frame_share must be in [0, 1], got {next_frame_share}")
         self.names = list(names)
         self.goals_per_obs = int(goals_per_obs)
+        self.next_frame_share = float(next_frame_share)
         self.index = enumerate_samples(source, self.names, context_size=context_size, len_traj_pred=len_traj_pred,
                                        traj_stride=traj_stride, min_dist=min_dist, max_dist=max_dist,
                                        skip_short=skip_short, log=log)
@@ -153,7 +156,12 @@ class ParallelSamples(_Samples):
     def goal_offsets(self, index: int) -> np.ndarray:
         """The (G,) target offsets item `index` draws in the current epoch."""
         s = self.index[index]
-        return self._rng(index).integers(s.min_goal, s.max_goal + 1, size=self.goals_per_obs)
+        rng = self._rng(index)
+        offsets = rng.integers(s.min_goal, s.max_goal + 1, size=self.goals_per_obs)
+        if self.next_frame_share > 0 and s.max_goal >= 1:
+            # a share of the targets is the rollout's own transition: one frame ahead
+            offsets[rng.random(self.goals_per_obs) < self.next_frame_share] = 1
+        return offsets
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         s = self.index[index]

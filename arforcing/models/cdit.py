@@ -46,6 +46,7 @@ class CDiTConfig:
     learn_sigma: bool = True
     context_noise_embed: bool = False
     x0_residual: bool = False
+    action_scale: float = 1.0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -79,6 +80,10 @@ class CDiT(nn.Module):
             embedding added to each frame's context tokens (before the LayerNorm). Its output
             layer is zero-initialised, so at init the function equals NWM's; when False the
             state_dict is exactly NWM's.
+        action_scale: actions are multiplied by this before the sinusoidal embedding. NWM's
+            embedding (max period 10000) barely varies over the small values of one step's motion
+            (|dyaw| ~ 0.1 rad, normalised dy ~ 0.005); a larger scale spreads them over its
+            frequencies. Adds no parameters; 1 = NWM's function exactly.
         x0_residual: the first C output channels are a residual on the last context frame:
             `out[:, :C] = last_frame + net(...)`. Adds no parameters (the state_dict is unchanged);
             with adaLN-Zero a fresh model predicts exactly the last context frame, i.e. it starts
@@ -92,10 +97,14 @@ class CDiT(nn.Module):
     def __init__(self, input_size: int = 32, context_size: int = 2, patch_size: int = 2, in_channels: int = 4,
                  hidden_size: int = 1152, depth: int = 28, num_heads: int = 16, mlp_ratio: float = 4.0,
                  learn_sigma: bool = True, context_noise_embed: bool = False, x0_residual: bool = False,
-                 generator: torch.Generator | None = None):
+                 action_scale: float = 1.0, generator: torch.Generator | None = None):
         super().__init__()
         self.config = CDiTConfig(input_size, context_size, patch_size, in_channels, hidden_size, depth,
-                                 num_heads, mlp_ratio, learn_sigma, context_noise_embed, x0_residual)
+                                 num_heads, mlp_ratio, learn_sigma, context_noise_embed, x0_residual,
+                                 float(action_scale))
+        if not 0.0 < action_scale < float("inf"):
+            raise ValueError(f"action_scale must be a finite number > 0, got {action_scale}")
+        self.action_scale = float(action_scale)
         if context_size < 1:
             raise ValueError(f"context_size must be >= 1, got {context_size}")
         self.context_size = context_size
@@ -196,6 +205,8 @@ class CDiT(nn.Module):
         """
         if tuple(rel_t.shape) != (y.shape[0],):
             raise ValueError(f"expected rel_t of shape ({y.shape[0]},), got {tuple(rel_t.shape)}")
+        if self.action_scale != 1.0:
+            y = y * self.action_scale
         return self.time_embedder(rel_t) + self.y_embedder(y)
 
     def embed_condition(self, t: torch.Tensor, y: torch.Tensor, rel_t: torch.Tensor) -> torch.Tensor:

@@ -37,7 +37,8 @@ class ParallelObjective(Objective):
 
         d = cfg.data
         return ParallelSamples(source, spec, names, goals_per_obs=d.goals_per_obs, min_dist=d.min_goal,
-                               max_dist=d.max_goal, len_traj_pred=max(d.max_goal, 0), **common)
+                               max_dist=d.max_goal, len_traj_pred=max(d.max_goal, 0),
+                               next_frame_share=d.next_frame_share, **common)
 
     @classmethod
     def forward_passes(cls, cfg) -> ForwardCount:
