@@ -292,3 +292,17 @@ def test_gradients_flow_to_every_parameter():
     model(**inp, context_noise_level=torch.rand(2, 2) * 1000).square().mean().backward()
     no_grad = [k for k, p in model.named_parameters() if p.grad is None or not p.grad.any()]
     assert not no_grad
+
+
+def test_action_scale_multiplies_the_action_before_the_embedding_and_keeps_the_state_dict():
+    trained = _random_model(input_size=8, context_size=2)
+    scaled = CDiT_models["CDiT-N/2"](input_size=8, context_size=2, action_scale=10.0).eval()
+    assert scaled.state_dict().keys() == trained.state_dict().keys()  # no parameters added
+    scaled.load_state_dict(trained.state_dict(), strict=True)
+    inp = _inputs(trained)
+    with torch.no_grad():
+        assert torch.equal(scaled(**inp), trained(**{**inp, "y": inp["y"] * 10.0}))
+        assert not torch.allclose(scaled(**inp), trained(**inp))
+    assert model_config("CDiT-N/2").action_scale == 1.0  # NWM's function by default
+    with pytest.raises(ValueError, match="action_scale"):
+        CDiT_models["CDiT-N/2"](input_size=8, context_size=2, action_scale=0.0)

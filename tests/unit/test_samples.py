@@ -138,6 +138,24 @@ def test_parallel_offsets_cover_the_inclusive_clipped_range(source):
     assert min(seen) == -3 and max(seen) == 64 and len(seen) == 68  # every integer in [-3, 64]
 
 
+def test_next_frame_share_draws_that_share_of_targets_at_offset_one(source):
+    plain = ParallelSamples(source, SPEC, ["a", "b", "c"], goals_per_obs=4, seed=5)
+    mixed = ParallelSamples(source, SPEC, ["a", "b", "c"], goals_per_obs=4, seed=5, next_frame_share=0.5)
+    only = ParallelSamples(source, SPEC, ["a", "b", "c"], goals_per_obs=4, seed=5, next_frame_share=1.0)
+    offsets = np.concatenate([mixed.goal_offsets(i) for i in range(len(mixed))])
+    share = (offsets == 1).mean()
+    assert 0.4 < share < 0.6 and len(set(offsets.tolist())) > 10  # the rest still spans the window
+    assert all((only.goal_offsets(i) == 1).all() for i in range(len(only)))
+    # the uniform draws are the same ones: an offset differs only where it was replaced by +1
+    for i in range(len(plain)):
+        a, b = plain.goal_offsets(i), mixed.goal_offsets(i)
+        assert ((a == b) | (b == 1)).all()
+    item = only[0]
+    assert torch.allclose(item["rel_t"], torch.full((4,), 1 / 128))
+    with pytest.raises(ValueError, match="next_frame_share"):
+        ParallelSamples(source, SPEC, ["a"], next_frame_share=1.5)
+
+
 def test_dataloader_collates_and_concat_propagates_epoch(source):
     a = ParallelSamples(source, SPEC, ["a"], seed=0)
     b = ARWindowSamples(source, SPEC, ["b", "c"], len_traj_pred=16)
