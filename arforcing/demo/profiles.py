@@ -1,55 +1,36 @@
-"""Demo profiles: every size, step count and evaluation budget of `arforcing demo` in one place.
+"""Demo profiles: every size, step count and evaluation budget of `arforcing demo`.
 
-A profile is a tree of frozen dataclasses. `get_profile(name, overrides)` returns a profile with
-dotted overrides applied (`--set train.lr=3e-4 --set model.name=CDiT-T/4`), parsed and type-checked
-by the trainer's config engine (`arforcing.config.coerce`): one override syntax everywhere.
-Trainer options without a profile field go through `train.trainer_overrides`.
+A profile is a YAML file (the built-in ones: arforcing/configs/demo/<name>.yaml) read into the
+frozen dataclasses below, which are its schema: top-level keys are `DemoProfile`'s fields, a section
+(world, tokenizer, model, diffusion, train, eval) holds its dataclass's fields, and `arms` maps each
+arm's name to its `ArmSpec` fields. `base: other.yaml` (relative to the file, or a built-in
+profile's name) is read first and the file states only what differs: sections, `budget_s` and each
+arm merge field by field, `NAME: null` under `arms` drops an arm, every other value (lists
+included) replaces the base's. A profile's name is its file's name. Values are type-checked by the
+trainer's config engine (`arforcing.config.coerce`); an unknown field or a wrong type is an error
+naming the file and the field.
 
-Every run is a trainer config: the profile's base run (the pretraining: NWM-style parallel
-supervision) plus, for an arm, the arm's overlay of `section.field=value` trainer overrides
-(`ArmSpec.overrides`), the way `configs/paper/` overlays its base. The demo never names a
-training schedule itself: an arm's objective is whatever its overlay selects. The run directory pins the profile (DIR/demo.json): resuming with a
-different one is refused; `section_digest` fingerprints each stage's inputs.
-
-Budgets: `budget_s` maps each stage group to its wall-time budget in seconds on the reference
-machine (2-core CPU VM, no GPU; it delivers about one core of throughput, hence one intra-op
-thread). Step counts come from measured step times (`benchmarks/demo_step_times.py --residual`:
-CPU seconds per optimizer step of 32 supervised frames with the recipe model CDiT-M/8: parallel
-0.119, AR Forcing L=8 0.202, L=16 0.301; inside the trainer ~0.14 / 0.21 with data loading). The
-pipeline records wall and CPU time of every stage in summary.json and says when a stage overruns.
-Measured on the old protocol (next-frame base, `ddim2`; seconds, wall / CPU, machine load ~1; see
-benchmarks/RESULTS.md):
-
-    stage group   mini budget  mini measured   quick budget  quick measured   full budget  full measured
-    world              10         1 / 1             30          22 / 22          80          43 / 43
-    latents             5         2 / 2             10           8 / 8           20          15 / 14
-    pretrain           15         1 / 1            390         388 / 387       1700        2127 / 1659
-    arms               20         1 / 1            250         244 / 243       4100        3961 / 3930
-    eval               60         5 / 5            180         187 / 186       1200        1248 / 1245
-    report             15         4 / 4             30          26 / 26          60         118 / 117
-    total             126        14 / 14           891         875 / 872       7161        7511 / 7009
-
-On the current protocol (NWM-style base, `trailing2`, world metrics, policies), on an idle VM (wall / CPU, s):
-    quick: world 20/20, latents 9/9, world_metrics 51/50, pretrain 288/268, arms 223/218, eval 144/141,
-           report 50/34; 785 s of stages (a clean-clone `make demo`: 16 min 7 s with the install, sharing
-           the VM with `full`; on an idle VM 748 s of stages).
-    full:  world 54/45, latents 28/19, world_metrics 77/70, pretrain 309/272, arms 1841/1786,
-           eval 1723/1667, policies 622/574 (1,000 policy steps each), report 201/133; 4,854 s
-           (1 h 21 min), sharing the VM with other jobs. The previous VM: 5,322 s with 400 policy steps.
-
-(+ ~4 s of start-up per invocation. Under load ~8 from other jobs mini took 33 s. full's pretraining
-shared the VM with another job, hence its wall > CPU; on an idle VM full needs about its CPU time.)
+`get_profile(name_or_path, overrides)` reads a profile and applies dotted overrides
+(`--set train.lr=3e-4 --set arms.ar_L8.objective.len_traj_pred=4`). Every run is a trainer config:
+the profile's base run (the pretraining: NWM-style parallel supervision) plus, for an arm, the
+arm's overlay of `section.field=value` trainer overrides (`ArmSpec.overrides`); trainer options
+without a profile field go through `train.trainer_overrides`. `budget_s` is each stage group's
+wall-time budget in seconds on the reference machine (measured times: benchmarks/RESULTS.md, "Demo").
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import typing
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 
-from arforcing.config import DiffusionConfig, ModelConfig, coerce, parse_value
+import yaml
+
+from arforcing.config import ConfigError, DiffusionConfig, ModelConfig, coerce, parse_value
 
 
 @dataclass(frozen=True)
@@ -79,13 +60,6 @@ class TokenizerSpec:
     vae_edge_weight: float = 0.0
     vae_max_frames: int = 20000
     cache_dtype: str = "float16"
-
-
-# The recipe's model and diffusion (docs/RESULTS.md, configs/world/recipe.yaml), as the trainer's own
-# config sections; model.input_size / in_channels 0 = the tokenizer's latent geometry.
-RECIPE_MODEL = ModelConfig(name="CDiT-M/8", input_size=0, in_channels=0, context_size=4, learn_sigma=False,
-                           x0_residual=True)
-RECIPE_DIFFUSION = DiffusionConfig(diffusion_steps=1000, noise_schedule="linear", parameterization="x0")
 
 
 @dataclass(frozen=True)
@@ -213,123 +187,180 @@ class DemoProfile:
         return tuple(a for a in self.arms if a.role == "core" or seed_index < self.extra_seeds)
 
 
-# ------------------------------------------------------------------------------- the profiles
-AR = ("objective.name=ar_forcing",)
-# the next-frame teacher-forcing schedule: one target per context, exactly one frame ahead
-NEXT_FRAME = ("data.goals_per_obs=1", "data.min_goal=1", "data.max_goal=1")
-# the context the evaluation feeds: its own chain (trailing 2-step DDIM), x0 clipped in every step
-SAMPLER_CONTEXT = ("objective.context_source=sampler", "objective.sampler_chain=trailing2",
-                   "objective.sampler_clip=true")
-
-CORE_ARMS = (
-    ArmSpec("parallel", label="continued NWM-style parallel"),
-    ArmSpec("ar_L8", AR + ("objective.len_traj_pred=8",), label="AR Forcing L=8 (x0 at the training t)"),
-)
-FULL_CORE_ARMS = CORE_ARMS + (
-    ArmSpec("ar_L8_sampler", AR + ("objective.len_traj_pred=8",) + SAMPLER_CONTEXT,
-            label="AR Forcing L=8, sampler context"),
-    ArmSpec("next_frame", NEXT_FRAME, label="next-frame teacher forcing"),
-)
-FULL_EXTRA_ARMS = (
-    ArmSpec("ar_L4", AR + ("objective.len_traj_pred=4",), role="ablation", label="AR Forcing L=4"),
-    ArmSpec("ar_L16", AR + ("objective.len_traj_pred=16",), role="ablation", label="AR Forcing L=16"),
-    ArmSpec("ar_scratch_L8", AR + ("objective.len_traj_pred=8",), init="scratch", role="ablation",
-            label="AR Forcing L=8 from scratch"),
-    ArmSpec("ar_L8_capped", AR + ("objective.len_traj_pred=8", "objective.context_source=x0_capped_t"),
-            role="lever", label="AR Forcing L=8, x0 at t<=150"),
-    # trained with generated frames noised to t_c ~ U{0..100}; rolled out at the middle of that range
-    ArmSpec("ar_L8_ctxnoise", AR + ("objective.len_traj_pred=8", "objective.context_noise_max_t=100",
-                                    "model.context_noise_embed=true"),
-            role="lever", label="AR Forcing L=8, context noise t<=100", eval_context_noise_t=50),
-    # Self Forcing (DMD) from the same base at the same forward-pass compute, evaluated with its own
-    # few-step sampler (configs/world/self_forcing.yaml holds the CPU learning rates)
-    ArmSpec("self_forcing_L8", ("objective.name=self_forcing", "objective.len_traj_pred=8",
-                                "objective.critic_lr=1e-4", "optim.lr=5e-5", "optim.betas=[0.0, 0.999]",
-                                "optim.weight_decay=0.01"),
-            role="lever", label="Self Forcing L=8 (DMD)", eval_sampler="renoise", eval_steps="trailing4"),
-)
-
-MINI = DemoProfile(
-    name="mini",
-    description="tiny sizes for the slow-marked end-to-end test (< 3 min on the 2-core VM)",
-    world=WorldSpec(preset="smoke", trajectories=4, frames=40, size=32),
-    tokenizer=TokenizerSpec(image_size=16),
-    model=replace(RECIPE_MODEL, name="CDiT-N/4"),
-    diffusion=replace(RECIPE_DIFFUSION, diffusion_steps=100),
-    train=TrainSpec(batch_size=4, goals_per_obs=2, min_goal=-8, max_goal=8, pretrain_steps=12, fork_steps=6,
-                    warmup_steps=2, checkpoint_every=6, ema_decay=0.9),
-    arms=(ArmSpec("parallel", label="continued NWM-style parallel"),
-          ArmSpec("ar_L2", AR + ("objective.len_traj_pred=2",), label="AR Forcing L=2")),
-    eval=EvalSpec(horizons_s=(1, 2), samples=3, batch_size=4, n_boot=200, video_samples=1, world_metrics_steps=20,
-                  plan_horizons_s=(2,), plan_samples=2, plan_candidates=4, plan_elites=2,
-                  closed_loop_episodes=1, closed_loop_execute=8, closed_loop_budget_factor=1.0),
-    budget_s={"world": 10, "tokenizer": 1, "latents": 5, "world_metrics": 10, "pretrain": 15, "arms": 20, "eval": 60,
-              "report": 15},
-)
-
-QUICK = DemoProfile(
-    name="quick",
-    description="the README default: the whole pipeline and the trend in <= 15 min on 2 CPU cores, one seed",
-    world=WorldSpec(preset="quick", trajectories=40, frames=100, size=48),
-    tokenizer=TokenizerSpec(image_size=32),
-    model=RECIPE_MODEL,
-    diffusion=RECIPE_DIFFUSION,
-    train=TrainSpec(pretrain_steps=2400, fork_steps=700),
-    arms=CORE_ARMS,
-    eval=EvalSpec(samples=12, video_samples=1, world_metrics_steps=700, plan_horizons_s=(2, 4), plan_samples=3,
-                  plan_candidates=32, closed_loop_episodes=2),
-    budget_s={"world": 40, "tokenizer": 1, "latents": 15, "world_metrics": 70, "pretrain": 300, "arms": 250,
-              "eval": 170, "report": 40},
-)
-
-FULL = DemoProfile(
-    name="full",
-    description="the run whose statistics count: 3 seeds, the len_traj_pred ablation, scratch and the levers (<= 2 h)",
-    world=WorldSpec(preset="quick", trajectories=80, frames=100, size=48),
-    tokenizer=TokenizerSpec(image_size=32),
-    model=RECIPE_MODEL,
-    diffusion=RECIPE_DIFFUSION,
-    train=TrainSpec(pretrain_steps=2400, fork_steps=500),
-    arms=FULL_CORE_ARMS + FULL_EXTRA_ARMS,
-    # Planning power at this budget: one planning pair at 2, 4 and 8 s costs ~4.4 CPU-s with 32
-    # candidates and a closed-loop episode ~3 CPU-s, so planning the three arms that decide the
-    # question on 4 pairs per environment (x 3 training environments x 3 seeds = 36 pairs per arm
-    # and horizon, plus 12 held out) and 2 episodes per environment and goal distance costs ~1,100
-    # CPU-s. Measured SD of paired ATE differences at 4 s: 1.7 spacing units (~0.48 m), so 36 pairs
-    # detect (1.96 + 0.84) * 1.7 / sqrt(36) = 0.78 units ~ 0.22 m at 80% power and alpha 0.05
-    # (docs/RESULTS.md, `experiments/results_tables.py`); at 8 s, 27 pairs detect ~0.55 m.
-    eval=EvalSpec(samples=16, video_samples=1, plan_horizons_s=(2, 4, 8), plan_samples=4, plan_candidates=32,
-                  closed_loop_goals_s=(2, 4), closed_loop_episodes=2,
-                  plan_arms=("parallel", "ar_L8", "ar_L8_sampler"), policy_steps=1000),
-    seeds=3,
-    extra_seeds=1,
-    shared_pretrain=True,
-    budget_s={"world": 80, "tokenizer": 1, "latents": 20, "world_metrics": 100, "pretrain": 400, "arms": 2700,
-              "eval": 2100, "policies": 900, "report": 100},
-)
-
-# The search for an arm that beats both baselines (copy-last, the mean frame) on the metrics that do
-# not reward blur: quick's world, base and budget, one seed, and the levers that fit its fork (the
-# sampler the arm is evaluated with, the context source, L). The learned latent is the same search
-# on another tokenizer: `--profile quick --set tokenizer.name=learned-vae` (docs/RESULTS.md).
-VARIANTS = replace(
-    QUICK,
-    name="variants",
-    description="quick's world and budget with the AR Forcing levers, one seed: the search for an arm that beats "
-                "copy-last and the mean frame (~35 min)",
-    arms=CORE_ARMS + (
-        ArmSpec("ar_L8_trailing4", AR + ("objective.len_traj_pred=8",), role="lever", eval_steps="trailing4",
-                label="AR Forcing L=8, evaluated with DDIM trailing4"),
-        ArmSpec("ar_L8_ctxnoise", AR + ("objective.len_traj_pred=8", "objective.context_noise_max_t=100",
-                                        "model.context_noise_embed=true"),
-                role="lever", label="AR Forcing L=8, context noise t<=100", eval_context_noise_t=50),
-        ArmSpec("ar_L16", AR + ("objective.len_traj_pred=16",), role="lever", label="AR Forcing L=16"),
-    ),
-    budget_s={**QUICK.budget_s, "arms": 800, "eval": 450},
-)
-
-PROFILES: dict[str, DemoProfile] = {p.name: p for p in (MINI, QUICK, FULL, VARIANTS)}
+# ------------------------------------------------------------------------------- the profile files
+PROFILE_DIR = Path(__file__).resolve().parent.parent / "configs" / "demo"
 STAGE_GROUPS = ("world", "tokenizer", "latents", "world_metrics", "pretrain", "arms", "eval", "policies", "report")
+
+
+def profile_names() -> list[str]:
+    """The built-in profiles (the YAML files of PROFILE_DIR)."""
+    return sorted(p.stem for p in PROFILE_DIR.glob("*.yaml"))
+
+
+def profile_path(profile: str | Path) -> Path:
+    """The file of a built-in profile's name, or `profile` itself when it is a YAML file path."""
+    text = str(profile)
+    if text in profile_names():
+        return PROFILE_DIR / f"{text}.yaml"
+    path = Path(text).expanduser()
+    if path.suffix in (".yaml", ".yml") or path.is_file():
+        if not path.is_file():
+            raise FileNotFoundError(f"demo profile file not found: {path}")
+        return path
+    raise ValueError(f"unknown demo profile {text!r}; expected one of {', '.join(profile_names())} "
+                     "or a YAML file path")
+
+
+def load_profile(profile: str | Path) -> DemoProfile:
+    """Read a profile file (following `base:`) into the schema; not yet validated (see get_profile)."""
+    path = profile_path(profile)
+    merged: dict = {}
+    for data, source in _read_chain(path):
+        merged = _merge(merged, _typed_layer(data, source), source)
+    return _build(merged, path.stem, str(path.resolve()))
+
+
+def _read_chain(path: Path, seen: tuple[Path, ...] = ()) -> list[tuple[dict, str]]:
+    """The mappings of `path` and its `base:` chain, base first, each with its file name."""
+    path = path.resolve()
+    if path in seen:
+        raise ConfigError(f"{path}: circular `base:` chain")
+    data = dict(_read_yaml(path, path.stat().st_mtime_ns))
+    base = data.pop("base", None)
+    if base is None:
+        return [(data, str(path))]
+    if not isinstance(base, str) or not base:
+        raise ConfigError(f"{path}: base = {base!r}: expected a file name (relative to this file) or a profile name")
+    base_path = path.parent / base
+    if not base_path.is_file():
+        if base not in profile_names():
+            raise ConfigError(f"{path}: base = {base!r}: no such file next to it and no built-in profile of that "
+                              f"name ({', '.join(profile_names())})")
+        base_path = PROFILE_DIR / f"{base}.yaml"
+    return _read_chain(base_path, seen + (path,)) + [(data, str(path))]
+
+
+@functools.lru_cache(maxsize=32)
+def _read_yaml(path: Path, mtime_ns: int) -> dict:
+    """One profile file's mapping (cached per file version: `arforcing --help` lists every profile)."""
+    try:
+        data = yaml.load(path.read_text(encoding="utf-8-sig"), Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f"{path}:{mark.line + 1}:{mark.column + 1}" if mark is not None else str(path)
+        raise ConfigError(f"{where}: not valid YAML ({getattr(err, 'problem', None) or err})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a YAML mapping of profile fields, got {type(data).__name__}")
+    return data
+
+
+def _typed_layer(data: dict, source: str) -> dict:
+    """One file's mapping with every field checked against the schema and typed."""
+    fields = _hints(DemoProfile)
+    out: dict = {}
+    for key, value in data.items():
+        if key == "name":
+            raise ConfigError(f"{source}: name: a profile's name is its file's name; remove the field")
+        if key not in fields:
+            raise ConfigError(f"{source}: unknown field {key!r}; valid fields: base, "
+                              f"{', '.join(k for k in fields if k != 'name')}")
+        tp = fields[key]
+        if key == "arms":
+            out[key] = _arms_layer(value, source)
+        elif dataclasses.is_dataclass(tp):
+            out[key] = {k: _typed_field(tp, key, k, v, source) for k, v in _mapping(value, key, source).items()}
+        elif typing.get_origin(tp) is dict:
+            value_tp = typing.get_args(tp)[1]
+            out[key] = {str(k): coerce(v, value_tp, f"{key}.{k}", source)
+                        for k, v in _mapping(value, key, source).items()}
+            for group in out[key] if key == "budget_s" else ():
+                if group not in STAGE_GROUPS:
+                    raise ConfigError(f"{source}: budget_s.{group}: not a stage group; expected one of "
+                                      f"{', '.join(STAGE_GROUPS)}")
+        else:
+            out[key] = coerce(value, tp, key, source)
+    return out
+
+
+def _arms_layer(value, source: str) -> dict:
+    arms: dict = {}
+    for name, spec in _mapping(value, "arms", source).items():
+        if spec is None:  # drop the base's arm
+            arms[str(name)] = None
+            continue
+        spec = _mapping(spec, f"arms.{name}", source)
+        if "name" in spec:
+            raise ConfigError(f"{source}: arms.{name}.name: an arm's name is its key under `arms`; remove the field")
+        arms[str(name)] = {k: _typed_field(ArmSpec, f"arms.{name}", k, v, source) for k, v in spec.items()}
+    return arms
+
+
+def _mapping(value, key: str, source: str) -> dict:
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise ConfigError(f"{source}: {key} must be a mapping, got {value!r}")
+    return value
+
+
+@functools.cache
+def _hints(cls: type) -> dict:
+    """The field types of a schema dataclass."""
+    return typing.get_type_hints(cls)
+
+
+def _typed_field(cls: type, section: str, key: str, value, source: str):
+    fields = _hints(cls)
+    if key not in fields or (cls is ArmSpec and key == "name"):
+        valid = [k for k in fields if not (cls is ArmSpec and k == "name")]
+        raise ConfigError(f"{source}: unknown field {section}.{key}; valid fields of {section}: {', '.join(valid)}")
+    return coerce(value, fields[key], f"{section}.{key}", source)
+
+
+def _merge(base: dict, layer: dict, source: str) -> dict:
+    """`layer` over `base`: mappings (sections, budget_s, each arm) field by field, other values replaced."""
+    out = dict(base)
+    for key, value in layer.items():
+        if key == "arms":
+            arms = dict(out.get("arms", {}))
+            for name, spec in value.items():
+                if spec is None:
+                    if name not in arms:
+                        raise ConfigError(f"{source}: arms.{name}: null drops an arm of the base, which has no "
+                                          f"arm {name!r}; its arms: {', '.join(arms) or 'none'}")
+                    del arms[name]
+                else:
+                    arms[name] = {**arms.get(name, {}), **spec}
+            out[key] = arms
+        elif isinstance(value, dict):
+            out[key] = {**out.get(key, {}), **value}
+        else:
+            out[key] = value
+    return out
+
+
+def _build(merged: dict, name: str, source: str) -> DemoProfile:
+    kwargs: dict = {"name": name}
+    hints = _hints(DemoProfile)
+    for f in dataclasses.fields(DemoProfile):
+        tp = hints[f.name]
+        if f.name == "name":
+            continue
+        if f.name == "arms":
+            kwargs["arms"] = tuple(ArmSpec(name=n, **spec) for n, spec in merged.get("arms", {}).items())
+        elif dataclasses.is_dataclass(tp):
+            kwargs[f.name] = tp(**merged.get(f.name, {}))
+        elif f.name in merged:
+            kwargs[f.name] = merged[f.name]
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            raise ConfigError(f"{source}: {f.name} is missing (in this file and its `base:` chain)")
+    return DemoProfile(**kwargs)
+
+
+def __getattr__(name: str):
+    if name == "PROFILES":  # the built-in profiles by name (read on use: each is a YAML file)
+        return {n: load_profile(n) for n in profile_names()}
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 # ------------------------------------------------------------------------------- overrides
@@ -366,23 +397,27 @@ def apply_override(profile: DemoProfile, text: str) -> DemoProfile:
 
 
 def _replace_field(obj, name: str, value, key: str):
-    hints = typing.get_type_hints(type(obj))
+    hints = _hints(type(obj))
     if name not in hints:
         raise ValueError(f"profile override {key}: unknown field {name!r}; valid: {', '.join(hints)}")
     return replace(obj, **{name: coerce(value, hints[name], key, "profile override")})
 
 
-def get_profile(name: str, overrides: typing.Sequence[str] = (), seeds: int | None = None) -> DemoProfile:
-    if name not in PROFILES:
-        raise ValueError(f"unknown demo profile {name!r}; expected one of {', '.join(PROFILES)}")
-    profile = PROFILES[name]
+def get_profile(profile: str | Path, overrides: typing.Sequence[str] = (), seeds: int | None = None) -> DemoProfile:
+    """A built-in profile by name (`quick`) or a profile YAML file path, with `section.field=value`
+    overrides applied and validated."""
+    path = profile_path(profile)
+    profile = load_profile(path)
     for text in overrides:
         profile = apply_override(profile, text)
     if seeds is not None:
         if seeds < 1:
             raise ValueError(f"--seeds must be >= 1, got {seeds}")
         profile = replace(profile, seeds=int(seeds))
-    validate_profile(profile)
+    try:
+        validate_profile(profile)
+    except ValueError as err:  # name the file: the checks see only the resolved profile
+        raise ConfigError(f"{path.resolve()}{' with overrides' if overrides else ''}: {err}") from None
     return profile
 
 
@@ -394,9 +429,6 @@ def validate_profile(p: DemoProfile) -> None:
     if unknown:
         raise ValueError(f"profile {p.name!r}: eval.plan_arms names {unknown}, which are not arms of the profile; "
                          f"arms: {names}")
-    core = [a.name for a in p.arms if a.role == "core"]
-    if "parallel" not in core or len(core) < 2:
-        raise ValueError(f"profile {p.name!r}: needs a core 'parallel' arm (the reference) and another core arm")
     for a in p.arms:
         if a.init not in ("pretrain", "scratch"):
             raise ValueError(f"arm {a.name}: init {a.init!r}, expected pretrain or scratch")
@@ -404,6 +436,9 @@ def validate_profile(p: DemoProfile) -> None:
             raise ValueError(f"arm {a.name}: role {a.role!r}, expected core, ablation or lever")
         if a.eval_context_noise_t < 0:
             raise ValueError(f"arm {a.name}: eval_context_noise_t {a.eval_context_noise_t}, expected >= 0")
+    core = [a.name for a in p.arms if a.role == "core"]
+    if "parallel" not in core or len(core) < 2:
+        raise ValueError(f"profile {p.name!r}: needs a core 'parallel' arm (the reference) and another core arm")
     from arforcing.demo.training import check_arm_configs
 
     check_arm_configs(p)  # every overlay parses and its compute can be matched

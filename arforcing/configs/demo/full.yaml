@@ -1,0 +1,78 @@
+# The `full` demo profile: the run whose statistics count (docs/RESULTS.md): quick's recipe with 3 seeds, twice
+# the trajectories, the len_traj_pred ablation, scratch, the levers and the policies (<= 2 h on 2 CPU cores).
+base: quick.yaml
+description: "the run whose statistics count: 3 seeds, the len_traj_pred ablation, scratch and the levers (<= 2 h)"
+
+world:
+  trajectories: 80
+
+train:
+  fork_steps: 500
+
+arms:  # after quick's parallel and ar_L8
+  ar_L8_sampler:
+    # the context the evaluation feeds: its own chain (trailing 2-step DDIM), x0 clipped in every step
+    overrides: [objective.name=ar_forcing, objective.len_traj_pred=8, objective.context_source=sampler,
+                objective.sampler_chain=trailing2, objective.sampler_clip=true]
+    label: AR Forcing L=8, sampler context
+  next_frame:
+    # the next-frame teacher-forcing schedule: one target per context, exactly one frame ahead
+    overrides: [data.goals_per_obs=1, data.min_goal=1, data.max_goal=1]
+    label: next-frame teacher forcing
+  ar_L4:
+    overrides: [objective.name=ar_forcing, objective.len_traj_pred=4]
+    role: ablation
+    label: AR Forcing L=4
+  ar_L16:
+    overrides: [objective.name=ar_forcing, objective.len_traj_pred=16]
+    role: ablation
+    label: AR Forcing L=16
+  ar_scratch_L8:
+    overrides: [objective.name=ar_forcing, objective.len_traj_pred=8]
+    init: scratch
+    role: ablation
+    label: AR Forcing L=8 from scratch
+  ar_L8_capped:
+    overrides: [objective.name=ar_forcing, objective.len_traj_pred=8, objective.context_source=x0_capped_t]
+    role: lever
+    label: AR Forcing L=8, x0 at t<=150
+  ar_L8_ctxnoise:
+    # trained with generated frames noised to t_c ~ U{0..100}; rolled out at the middle of that range
+    overrides: [objective.name=ar_forcing, objective.len_traj_pred=8, objective.context_noise_max_t=100,
+                model.context_noise_embed=true]
+    role: lever
+    label: AR Forcing L=8, context noise t<=100
+    eval_context_noise_t: 50
+  self_forcing_L8:
+    # Self Forcing (DMD) from the same base at the same forward-pass compute, evaluated with its own
+    # few-step sampler (configs/world/self_forcing.yaml holds the CPU learning rates)
+    overrides: [objective.name=self_forcing, objective.len_traj_pred=8, objective.critic_lr=1e-4, optim.lr=5e-5,
+                "optim.betas=[0.0, 0.999]", optim.weight_decay=0.01]
+    role: lever
+    label: Self Forcing L=8 (DMD)
+    eval_sampler: renoise
+    eval_steps: trailing4
+
+# Planning power at this budget: one planning pair at 2, 4 and 8 s costs ~4.4 CPU-s with 32 candidates and a
+# closed-loop episode ~3 CPU-s, so planning the three arms that decide the question on 4 pairs per environment
+# (x 3 training environments x 3 seeds = 36 pairs per arm and horizon, plus 12 held out) and 2 episodes per
+# environment and goal distance costs ~1,100 CPU-s. Measured SD of paired ATE differences at 4 s: 1.7 spacing
+# units (~0.48 m), so 36 pairs detect (1.96 + 0.84) * 1.7 / sqrt(36) = 0.78 units ~ 0.22 m at 80% power and
+# alpha 0.05 (docs/RESULTS.md, `experiments/results_tables.py`); at 8 s, 27 pairs detect ~0.55 m.
+eval:
+  samples: 16
+  plan_horizons_s: [2, 4, 8]
+  plan_samples: 4
+  closed_loop_goals_s: [2, 4]
+  plan_arms: [parallel, ar_L8, ar_L8_sampler]
+  world_metrics_steps: 1000
+  policy_steps: 1000  # the CPU-sized GNM and NoMaD beside the world model
+
+seeds: 3
+extra_seeds: 1
+# one pretraining (seed 0) that every seed's arms fork from, as the paper fine-tunes the one NWM checkpoint:
+# seeds then vary the fine-tuning only (its data order and noise), not the base
+shared_pretrain: true
+
+budget_s: {world: 80, tokenizer: 1, latents: 20, world_metrics: 100, pretrain: 400, arms: 2700, eval: 2100,
+           policies: 900, report: 100}
