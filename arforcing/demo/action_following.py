@@ -126,7 +126,7 @@ def action_following(loaded: dict, seeds_of: dict[str, list[int]], groups: dict[
                         block = (data or {}).get("action_response") or {}
                         if block.get("per_sample"):
                             blocks.setdefault(s, []).append(block["per_sample"])
-                            entry["horizons_s"] = list(data["horizons_s"])
+                            entry["horizons_s"] = list(block.get("horizons_s") or data["horizons_s"])
                 if not blocks:
                     continue
                 resp = response_block(blocks, entry["horizons_s"], seed=seed, n_boot=n_boot)

@@ -81,9 +81,11 @@ def _psnr(pred: torch.Tensor, target: torch.Tensor) -> np.ndarray:
 class ActionResponse:
     """The counterfactual rollouts of one rollout-mode evaluation.
 
-    rollout: `(x_cond (B*G, K, ...), actions (B*G, N, 3), generators) -> (B*G, H, 3, S, S)` at the
-        scored steps, with the evaluation's own noise (the caller passes fresh generators seeded
-        exactly as for the true rollout).
+    steps: the 0-based rollout steps of the scored horizons this covers (the first H' of the
+        evaluation's horizons; a longer rollout is not run for the counterfactuals).
+    rollout: `(x_cond (B*G, K, ...), actions (B*G, n, 3), keep) -> (B*G, len(keep), 3, S, S)`, with
+        the evaluation's own noise (the caller passes fresh generators seeded exactly as for the
+        true rollout).
     world_paths: optional `(observations, kind) -> (B, H, 3, S, S)` re-rendered ground truth of
         the true path (kind "true") and of each counterfactual path.
     """
@@ -109,18 +111,21 @@ class ActionResponse:
         b, g = pred.shape[:2]
         tgt = targets.unsqueeze(1).expand_as(pred)
         last = x[:, -1].unflatten(0, (b, g)).unsqueeze(2).expand_as(pred)
+        h = len(self.steps)
+        pred, tgt, last, targets = pred[:, :, :h], tgt[:, :, :h], last[:, :, :h], targets[:, :h]
         out = {f"{PREFIX}psnr/true": _psnr(pred, tgt), f"{PREFIX}frame_change": _mean_abs(pred, last),
                f"{PREFIX}turn": cumulative_turn(y.unflatten(0, (b, g))[:, 0], self.steps)}
+        n = self.steps[-1] + 1
         for kind in COUNTERFACTUALS:
-            cf = rollout(x, counterfactual_actions(y, kind, self.spec)).unflatten(0, (b, g))
+            cf = rollout(x, counterfactual_actions(y[:, :n], kind, self.spec), self.steps).unflatten(0, (b, g))
             out[f"{PREFIX}psnr/{kind}"] = _psnr(cf, tgt)
             out[f"{PREFIX}out_diff/{kind}"] = _mean_abs(pred, cf)
         if self.world_paths is not None:
-            true = self.world_paths(observations, "true")
+            true = self.world_paths(observations, "true")[:, :h]
             out[f"{PREFIX}world_psnr/true"] = _psnr(true, targets)
             out[f"{PREFIX}world_frame_change"] = _mean_abs(true, x[::g, -1].unsqueeze(1).expand_as(true))
             for kind in COUNTERFACTUALS:
-                cf = self.world_paths(observations, kind)
+                cf = self.world_paths(observations, kind)[:, :h]
                 out[f"{PREFIX}world_psnr/{kind}"] = _psnr(cf, targets)
                 out[f"{PREFIX}world_out_diff/{kind}"] = _mean_abs(true, cf)
         return out

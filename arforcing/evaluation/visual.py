@@ -89,8 +89,10 @@ class VisualEvalConfig:
     strict_metrics: bool = False  # a metric without weights is an error instead of being skipped
     world_metrics: str | None = None  # dir of `arforcing metrics train` models: IDM action error, feature distances
     # rollout mode: also roll out mirrored and zero-motion actions from the same context and noise
-    # (evaluation.action_response); triples the rollout cost
+    # (evaluation.action_response), up to this horizon in seconds (0 = every horizon); each
+    # counterfactual costs one more rollout of that length
     action_response: bool = True
+    action_response_max_s: float = 0.0
     weights: MetricWeights = field(default_factory=MetricWeights)
 
     def goals(self) -> int:
@@ -162,7 +164,12 @@ class _Evaluator:
                                      "motion to mirror; use --actions train")
         else:
             render, why = ar.world_path_renderer(cfg.root, cfg.dataset, self.trajs, self.plan, predictor.image_size)
-            self.response = ar.ActionResponse(self.spec, [s - 1 for s in self.plan.steps], render, why)
+            covered = [s - 1 for s, h in zip(self.plan.steps, self.plan.horizons_s)
+                       if not cfg.action_response_max_s or h <= cfg.action_response_max_s]
+            if not covered:
+                raise ValueError(f"action_response_max_s = {cfg.action_response_max_s:g} is shorter than every "
+                                 f"horizon {list(self.plan.horizons_s)}; pass 0 for every horizon")
+            self.response = ar.ActionResponse(self.spec, covered, render, why)
 
     def _check_resolution(self) -> None:
         width, height = frame_size(next(iter(self.trajs.values())))
@@ -261,11 +268,11 @@ class _Evaluator:
     def _keys(self, observations) -> list[str]:
         return [f"{o.uid}|g{j}" for o in observations for j in range(self.goals)]
 
-    def _rollout_fn(self, batch: EvalBatch, keep: Sequence[int] | None | str = "scored"):
-        """A rollout from the batch's context with the true rollout's noise (fresh generators, same seeds)."""
-        steps = [s - 1 for s in self.plan.steps] if keep == "scored" else keep
+    def _rollout_fn(self, batch: EvalBatch):
+        """`(x, y, keep) ->` a rollout from the batch's context with the true rollout's noise (fresh
+        generators, the same seeds)."""
         keys = self._keys(batch.observations)
-        return lambda x, y: self.p.rollout(x, y, batch.rel_t, sample_generators(self.cfg.seed, keys), steps)
+        return lambda x, y, keep: self.p.rollout(x, y, batch.rel_t, sample_generators(self.cfg.seed, keys), keep)
 
     def _counterfactual_videos(self, batch: EvalBatch, video_uids: set[str]) -> dict[str, dict[str, np.ndarray]]:
         """uid -> {counterfactual: every rollout step of goal 0 (uint8)} for the report's videos."""
@@ -274,9 +281,9 @@ class _Evaluator:
             if o.uid not in video_uids:
                 continue
             one = EvalBatch([o], batch.x_cond[i : i + 1], batch.targets[i : i + 1], batch.y[i : i + 1], batch.rel_t)
-            fn = self._rollout_fn(one, keep=None)
+            fn = self._rollout_fn(one)
             x, y = self._expanded(one.x_cond), self._expanded(one.y)
-            out[o.uid] = {f"model_{kind}": _uint8_hwc(fn(x, ar.counterfactual_actions(y, kind, self.spec))[0])
+            out[o.uid] = {f"model_{kind}": _uint8_hwc(fn(x, ar.counterfactual_actions(y, kind, self.spec), None)[0])
                           for kind in ar.COUNTERFACTUALS}
         return out
 
@@ -360,7 +367,9 @@ class _Evaluator:
         response = {"skipped": self.response_skipped}
         if self.response is not None:
             response = {**self.response.describe(),
-                        **ar.results(merged, plan.horizons_s, seed=cfg.seed, n_boot=cfg.n_boot),
+                        "horizons_s": list(plan.horizons_s[: len(self.response.steps)]),
+                        **ar.results(merged, plan.horizons_s[: len(self.response.steps)], seed=cfg.seed,
+                                     n_boot=cfg.n_boot),
                         "per_sample": ar.per_sample(merged)}
         for base in self.baselines:
             entry = {"kind": "baseline", "label": BASELINE_LABELS[base], "results": results[base]}

@@ -107,3 +107,22 @@ def test_a_model_that_follows_its_yaw_responds(smoke_world, tmp_path):
 def test_action_response_is_skipped_with_a_reason(smoke_world, tmp_path):
     res = _run(IgnoresAction(), smoke_world, tmp_path, action_response=False)
     assert res["action_response"] == {"skipped": "turned off (action_response = False)"}
+
+
+def test_counterfactuals_cover_only_the_horizons_asked_for(smoke_world, tmp_path):
+    class Counting(IgnoresAction):
+        lengths: list = []
+
+        def rollout(self, x_cond, actions, rel_t, generators, keep=None):
+            self.lengths.append(actions.shape[1])
+            return super().rollout(x_cond, actions, rel_t, generators, keep)
+
+    pred = Counting()
+    res = _run(pred, smoke_world, tmp_path, action_response_max_s=1.0)
+    resp = res["action_response"]
+    assert resp["horizons_s"] == [1.0] and len(resp["model"]["mirrored"]["psnr_true_minus_cf_all"]) == 1
+    assert np.shape(resp["per_sample"]["psnr_zero"]) == (res["n_observations"], 1)
+    # the true rollout runs 8 steps (2 s); the counterfactuals of the scored batch only 4 (1 s)
+    assert 8 in pred.lengths and pred.lengths.count(4) == 2
+    with pytest.raises(ValueError, match="action_response_max_s"):
+        _run(IgnoresAction(), smoke_world, tmp_path / "x", action_response_max_s=0.5)
