@@ -58,9 +58,29 @@ def open_weights(path: str | Path) -> WeightsSource:
         return WeightsSource("model-dir", directory, directory / MODEL_FILE, ema)
     from arforcing.training.checkpoint import resolve_checkpoint
 
+    if not p.exists():
+        raise FileNotFoundError(f"{p}: no such run or model directory")
     step = resolve_checkpoint(p)
+    if (step / "config.json").is_file():
+        read_model_config(step)  # refuses a policy run's checkpoint, naming it as one
     ema = step / EMA_FILE
     return WeightsSource("training-checkpoint", step, step / MODEL_FILE, ema if ema.is_file() else None)
+
+
+def load_weights_into(model: torch.nn.Module, file: str | Path) -> str:
+    """Load `file` into `model` after checking its digest and its keys and shapes; returns its SHA-256.
+
+    Every reader of a run's or model directory's weights goes through here (or `models.checkpoint.
+    load_model`): a damaged file (`CorruptWeightsError`, exit 1), an unreadable one and weights of
+    another architecture (`CheckpointError`, exit 2) are reported by name, never as a traceback."""
+    from arforcing.models.checkpoint import check_state_dict, read_safetensors
+    from arforcing.utils.digest import verify_weights
+
+    sha = verify_weights(file)
+    state = read_safetensors(file)
+    check_state_dict(model, state, str(file))
+    model.load_state_dict(state, strict=True)
+    return sha
 
 
 def check_model_diffusion(cfg: Config) -> None:

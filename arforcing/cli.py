@@ -5,7 +5,7 @@ subcommand (e.g. `data`, `world`, `train`) whose parser sets `func` to a callabl
 parsed arguments and returning an exit code. New subcommands appear by adding a module there.
 
 Exit codes: 0 success; 1 a run-time failure (non-finite loss, disk full, out of memory, an I/O
-error), reported as one message; 2 a usage or input error (bad arguments, a missing or malformed
+error, a weight file damaged after it was written), reported as one message; 2 a usage or input error (bad arguments, a missing or malformed
 file, a refused run directory), reported as one message naming the file, field or value. Any other
 exception is a bug and shows its traceback. `arforcing --debug COMMAND ...` shows the traceback of
 every error.
@@ -33,7 +33,13 @@ _INPUT_ERRORS = (CLIError, ValueError, FileNotFoundError, FileExistsError, IsADi
 
 
 def exit_code(err: BaseException) -> int | None:
-    """2 for an input error, 1 for a run-time failure, None for a bug (see the module docstring)."""
+    """2 for an input error, 1 for a run-time failure, None for a bug (see the module docstring).
+
+    An error class may say which it is with an `exit_code` attribute (a weight file whose digest
+    differs from its record is a run-time failure, though it is a ValueError)."""
+    own = getattr(type(err), "exit_code", None)
+    if own in (EXIT_FAILURE, EXIT_USAGE):
+        return own
     if isinstance(err, _INPUT_ERRORS):
         return EXIT_USAGE
     names = {cls.__name__ for cls in type(err).__mro__}

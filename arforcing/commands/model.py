@@ -30,7 +30,8 @@ def register(subparsers) -> None:
     imp.set_defaults(func=_import_nwm)
 
     info = sub.add_parser("info", help="size on disk, parameter count and config of a checkpoint")
-    info.add_argument("path", type=Path, help="our model directory (or a file in it) or an NWM checkpoint")
+    info.add_argument("path", type=Path, help="our model directory (or a file in it), a training run directory "
+                                              "(its latest checkpoint) or an NWM checkpoint")
     info.add_argument("--trust-pickle", action="store_true", help="as for import-nwm")
     info.add_argument("--json", action="store_true", help="print one JSON object")
     info.set_defaults(func=_info)
@@ -70,12 +71,22 @@ def _describe(path: Path, trust_pickle: bool) -> dict:
     )
 
     if path.is_dir() or path.name in (CONFIG_FILE, "model.safetensors", "ema.safetensors"):
-        directory = path if path.is_dir() else path.parent
+        from arforcing.assemble import open_weights
+        from arforcing.models.checkpoint import check_weights_header
+        from arforcing.utils.digest import verify_weights
+
+        # a model directory, or a training run (its latest checkpoint), as `eval --checkpoint` takes
+        directory = open_weights(path if path.is_dir() else path.parent).directory
         config, raw = read_model_config(directory)
         files = {p.name: p.stat().st_size for p in sorted(directory.iterdir()) if p.is_file()}
+        weights = [directory / "model.safetensors"] + ([directory / raw["ema_file"]] if raw.get("ema_file") else [])
+        digests = {}
+        for file in dict.fromkeys(weights):
+            digests[file.name] = verify_weights(file)  # a damaged file is refused, naming its record
+            check_weights_header(config, file)  # an edited config.json that contradicts the weights
         return {
             "path": str(directory), "format": raw["format"], "model": raw.get("model"),
-            "size_bytes": sum(files.values()), "files": files,
+            "size_bytes": sum(files.values()), "files": files, "sha256": digests,
             "n_params": count_safetensors_params(directory / "model.safetensors"),
             "ema_file": raw.get("ema_file"), "config": config.to_dict(), "metadata": raw.get("metadata", {}),
         }

@@ -11,7 +11,6 @@
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -20,6 +19,7 @@ import torch
 
 from arforcing.config import Config, load_config
 from arforcing.context import ContextUpdate
+from arforcing.utils.digest import sha256_file
 
 
 @dataclass
@@ -58,14 +58,6 @@ def sampler_timesteps(diffusion, steps: int | str | None) -> list[int]:
     return chain_timesteps(len(diffusion.original_betas), steps)
 
 
-def sha256_file(path: str | Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def _model_dir_config(directory: Path, overrides: dict) -> Config:
     from arforcing.models.checkpoint import read_model_config
 
@@ -84,7 +76,7 @@ def _model_dir_config(directory: Path, overrides: dict) -> Config:
     m = cfg.model
     m.input_size, m.context_size, m.in_channels = cdit.input_size, cdit.context_size, cdit.in_channels
     m.learn_sigma, m.context_noise_embed = cdit.learn_sigma, cdit.context_noise_embed
-    m.x0_residual = cdit.x0_residual
+    m.x0_residual, m.action_scale = cdit.x0_residual, cdit.action_scale
     for key, value in overrides.items():
         setattr(cfg.data, key, value)
     return cfg
@@ -96,9 +88,9 @@ def load_world_model(path: str | Path, *, which: str = "ema", device: str | torc
     """Load everything needed to sample from a checkpoint (see module docstring)."""
     import sys
 
-    from safetensors.torch import load_file
-
-    from arforcing.assemble import build_diffusion, build_model, build_tokenizer, check_latent_shape, open_weights
+    from arforcing.assemble import (
+        build_diffusion, build_model, build_tokenizer, check_latent_shape, load_weights_into, open_weights,
+    )
 
     overrides = {k: v for k, v in (("tokenizer", tokenizer), ("tokenizer_path", tokenizer_path),
                                    ("image_size", image_size)) if v is not None}
@@ -120,17 +112,18 @@ def load_world_model(path: str | Path, *, which: str = "ema", device: str | torc
     if source.kind == "model-dir":  # its config.json names the exact architecture
         from arforcing.models.checkpoint import load_model
 
-        model, _ = load_model(source.directory, which=which, device=device)
+        model, _ = load_model(source.directory, which=which, device=device)  # digest verified there
+        sha = sha256_file(weights)
     else:
         model = build_model(cfg)
-        model.load_state_dict(load_file(str(weights)), strict=True)
+        sha = load_weights_into(model, weights)
     model = model.to(device).eval()
     tok = build_tokenizer(cfg)
     if hasattr(tok, "to"):
         tok = tok.to(device)
     # the model must be able to consume this tokenizer's latents at the configured image size
     check_latent_shape(cfg, tok.latent_shape(cfg.data.image_size), f"tokenizer {tok.identity()} at {cfg.data.image_size} px")
-    return WorldModel(model, build_diffusion(cfg), tok, cfg, weights, sha256_file(weights), source.kind)
+    return WorldModel(model, build_diffusion(cfg), tok, cfg, weights, sha, source.kind)
 
 
 class CheckpointPredictor:

@@ -310,8 +310,6 @@ def save_world_metrics(wm: WorldMetrics, out_dir) -> None:
 
 def load_world_metrics(path, expected_digest: str | None = None) -> WorldMetrics:
     """Load metric models from `path`; `expected_digest` (a `world_digest`) refuses another world's."""
-    from safetensors.torch import load_file
-
     path = Path(path)
     meta_file, weights_file = path / META_FILE, path / WEIGHTS_FILE
     if not meta_file.is_file() or not weights_file.is_file():
@@ -327,11 +325,14 @@ def load_world_metrics(path, expected_digest: str | None = None) -> WorldMetrics
         raise WorldMismatchError(f"{path}: these world metrics were trained on world digest "
                                  f"{meta.get('world_digest')} (datasets {meta.get('datasets')}), not on the expected "
                                  f"world {expected_digest}; train metric models for that world")
-    sha = hashlib.sha256(weights_file.read_bytes()).hexdigest()
-    if meta.get("weights_sha256") != sha:
-        raise ValueError(f"{weights_file}: sha256 {sha[:16]}... differs from the {META_FILE} record "
-                         f"{str(meta.get('weights_sha256'))[:16]}...: the weights were changed or half-written")
-    tensors = load_file(str(weights_file))
+    from arforcing.models.checkpoint import read_safetensors
+    from arforcing.utils.digest import verify_weights
+
+    if not isinstance(meta.get("weights_sha256"), str):
+        raise ValueError(f"{meta_file}: no weights_sha256 record of {WEIGHTS_FILE} (a half-written model?); "
+                         "train the metric models again")
+    verify_weights(weights_file)  # against the weights_sha256 of META_FILE
+    tensors = read_safetensors(weights_file)
     idm = meta["idm"]
     net = InverseDynamicsNet(IDMConfig(image_size=idm["image_size"], channels=tuple(idm["channels"]),
                                        head_channels=idm["head_channels"], stride=idm["stride"]))

@@ -3,10 +3,13 @@
 Our format is a directory:
     config.json          {"format": "arforcing-cdit", "version": 1, "model": <registry name or null>,
                           "kwargs": <CDiT constructor kwargs>, "ema_file": <file with EMA weights or null>,
-                          "metadata": {...}}
+                          "metadata": {...}, "files": {<weights file>: {"sha256", "bytes"}}}
     model.safetensors    the model weights
     ema.safetensors      optional EMA weights
 Every file is written atomically and config.json last, so a directory with a config is complete.
+`load_model` checks each weights file against its recorded digest first
+(`arforcing.utils.digest.verify_weights`); directories written before digests were recorded load
+unchecked.
 
 NWM checkpoints are `torch.save`d dicts `{"model", "ema", "opt", "args", "epoch", "train_steps"}`
 (keys possibly prefixed `module.` by DDP or `_orig_mod.` by torch.compile); NWM evaluates "ema".
@@ -26,11 +29,12 @@ from typing import Any, Mapping
 import torch
 import torch.nn as nn
 from safetensors import SafetensorError, safe_open
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
 
 from arforcing.models.cdit import CDiT, CDiTConfig
 from arforcing.models.registry import CDIT_SIZES, size_name
-from arforcing.utils.io import atomic_path, atomic_write_json
+from arforcing.utils.digest import file_record, verify_weights
+from arforcing.utils.io import atomic_save_safetensors, atomic_write_json
 
 FORMAT = "arforcing-cdit"
 VERSION = 1
@@ -98,6 +102,7 @@ def read_torch_checkpoint(path: str | Path, allow_unsafe_pickle: bool = False) -
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
+    verify_weights(path, unrecorded=False)  # a file of the hub cache has the digest of its download
     _check_torch_container(path)
     try:
         return _torch_load(path, allow_unsafe_pickle)
@@ -263,19 +268,20 @@ def save_model(path: str | Path, model: nn.Module | Mapping[str, torch.Tensor], 
     path.mkdir(parents=True, exist_ok=True)
     with torch.device("meta"):
         template = CDiT(**config.to_dict())
+    files = {}
     for file, weights in ((MODEL_FILE, model), (EMA_FILE, ema)):
         if weights is None:
             continue
         tensors = _tensors(weights)
         check_state_dict(template, tensors, f"save_model({path / file})")
-        with atomic_path(path / file) as tmp:
-            save_file(tensors, str(tmp), metadata={"format": FORMAT})
+        atomic_save_safetensors(path / file, tensors, metadata={"format": FORMAT})
+        files[file] = file_record(path / file)
     if ema is None and (path / EMA_FILE).exists():
         (path / EMA_FILE).unlink()  # a stale EMA from an earlier save must not be read back
     ema_file = EMA_FILE if ema is not None else (MODEL_FILE if ema_is_model else None)
     atomic_write_json(path / CONFIG_FILE, {
         "format": FORMAT, "version": VERSION, "model": size_name(config), "kwargs": config.to_dict(),
-        "ema_file": ema_file, "metadata": dict(metadata or {}),
+        "ema_file": ema_file, "metadata": dict(metadata or {}), "files": files,
     })
     return path
 
@@ -301,6 +307,9 @@ def read_model_config(path: str | Path) -> tuple[CDiTConfig, dict]:
         raw = json.loads(cfg_path.read_text())
     except json.JSONDecodeError as err:
         raise CheckpointError(f"{cfg_path}: not valid JSON ({err})") from err
+    if isinstance(raw, dict) and raw.get("format") == "arforcing-policy":
+        raise CheckpointError(f"{cfg_path}: this is a policy (GNM / NoMaD), not a world model: pass it with "
+                              "--policy (or --propose), not --checkpoint")
     if not isinstance(raw, dict) or raw.get("format") != FORMAT:
         raise CheckpointError(f"{cfg_path}: expected 'format': {FORMAT!r}")
     if raw.get("version") != VERSION:
@@ -324,7 +333,26 @@ def load_model(path: str | Path, which: str = "ema", device: str | torch.device 
         raise ValueError(f"which must be 'ema' or 'model', got {which!r}")
     if not file.is_file():
         raise FileNotFoundError(f"{file}: weights file listed in {directory / CONFIG_FILE} is missing")
-    return build_with_weights(config, read_safetensors(file), str(file), device), config
+    return build_with_weights(config, read_weights(file), str(file), device), config
+
+
+def read_weights(file: str | Path) -> dict[str, torch.Tensor]:
+    """The tensors of a weights file, after `verify_weights` checked it against its recorded digest."""
+    verify_weights(file)
+    return read_safetensors(file)
+
+
+def check_weights_header(config: CDiTConfig, file: str | Path) -> None:
+    """Raise `CheckpointMismatchError` unless the keys and shapes in `file`'s header are `config`'s
+    (reads the header only: an edited config.json that contradicts the weights is caught cheaply)."""
+    with torch.device("meta"):
+        template = CDiT(**config.to_dict())
+    try:
+        with safe_open(str(file), framework="pt") as f:
+            shapes = {key: torch.empty(f.get_slice(key).get_shape(), device="meta") for key in f.keys()}
+    except SafetensorError as err:
+        raise CheckpointError(f"{file}: not a readable safetensors file ({err}); it is truncated or garbled") from err
+    check_state_dict(template, shapes, f"{file} (against the config in {Path(file).parent / CONFIG_FILE})")
 
 
 def count_safetensors_params(file: str | Path) -> int:

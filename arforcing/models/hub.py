@@ -166,7 +166,7 @@ class PretrainedCDiT(CDiT, ModelHubMixin, library_name="arforcing", tags=["navig
     def _from_pretrained(cls, *, model_id: str, revision: str | None = None, cache_dir: Any = None,
                          force_download: bool = False, local_files_only: bool = False, token: Any = None,
                          which: str = "ema", device: str | torch.device = "cpu", **_hub_kwargs: Any) -> "PretrainedCDiT":
-        from safetensors.torch import load_file
+        from arforcing.models.checkpoint import read_weights
 
         directory = model_dir(model_id, revision=revision, cache_dir=cache_dir)
         config, raw = read_model_config(directory)
@@ -177,7 +177,8 @@ class PretrainedCDiT(CDiT, ModelHubMixin, library_name="arforcing", tags=["navig
         file = directory / (raw["ema_file"] if which == "ema" else MODEL_FILE)
         if not file.is_file():
             raise FileNotFoundError(f"{file}: weights file listed in {directory / CONFIG_FILE} is missing")
-        return cls.from_config(config, load_file(str(file)), str(file), device=device, ema=which == "ema")
+        # digest checked against config.json's record and, for a download, the hub cache's blob name
+        return cls.from_config(config, read_weights(file), str(file), device=device, ema=which == "ema")
 
     @classmethod
     def from_config(cls, config: CDiTConfig, state_dict: dict, source: str, *, device: str | torch.device = "cpu",

@@ -26,10 +26,10 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors.torch import load_file, save_file
+from arforcing.utils.digest import file_record, verify_weights
 
 from arforcing.policies.registry import PolicyConfig, build_policy, get_policy_config, policy_config_from_dict
-from arforcing.utils.io import atomic_path, atomic_write_json
+from arforcing.utils.io import atomic_save_safetensors, atomic_write_json
 
 FORMAT = "arforcing-policy"
 STUB_PREFIXES = ("vint_train.", "gnm_train.", "torch.nn.", "torchvision.", "torch.optim.")
@@ -63,11 +63,13 @@ def save_policy(directory: str | Path, model: torch.nn.Module, config: PolicyCon
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     state = model.state_dict() if isinstance(model, torch.nn.Module) else model
+    files = {}
     for name, tensors in (("model", state), ("ema", ema)):
         if tensors is not None:
-            with atomic_path(directory / f"{name}.safetensors") as tmp:
-                save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, str(tmp))
-    write_policy_config(directory, config, metadata)
+            file = directory / f"{name}.safetensors"
+            atomic_save_safetensors(file, {k: v.detach().contiguous().cpu() for k, v in tensors.items()})
+            files[file.name] = file_record(file)
+    write_policy_config(directory, config, {**(metadata or {}), "files": files})
     return directory
 
 
@@ -80,8 +82,13 @@ def read_policy_config(directory: str | Path) -> PolicyConfig:
     path = Path(directory) / "config.json"
     if not path.is_file():
         raise FileNotFoundError(f"{path}: not a policy directory (no config.json)")
-    doc = json.loads(path.read_text())
-    if doc.get("format") != FORMAT or "policy" not in doc:
+    try:
+        doc = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise CheckpointError(f"{path}: not valid JSON ({err}); the file is truncated or garbled") from err
+    if isinstance(doc, dict) and doc.get("format") == "arforcing-cdit":
+        raise CheckpointError(f"{path}: this is a world model (CDiT), not a policy: pass it with --checkpoint")
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT or "policy" not in doc:
         raise CheckpointError(f"{path}: expected {{'format': {FORMAT!r}, 'policy': {{...}}}}")
     return policy_config_from_dict(doc["policy"], str(path))
 
@@ -105,8 +112,16 @@ def load_policy(path: str | Path, *, which: str = "ema", device: str | torch.dev
         file = directory / "model.safetensors"
     if not file.is_file():
         raise FileNotFoundError(f"{file}: missing policy weights")
+    from arforcing.models.checkpoint import read_safetensors
+
+    verify_weights(file, unrecorded=False)  # against state.json (a run) or config.json (an import)
+    state = read_safetensors(file)
     model = build_policy(config)
-    model.load_state_dict(load_file(str(file)), strict=True)
+    try:
+        model.load_state_dict(state, strict=True)
+    except RuntimeError as err:
+        raise CheckpointError(f"{file}: the weights do not fit the policy in {directory / 'config.json'}: "
+                              f"{str(err).splitlines()[0]}") from err
     return model.to(device).eval(), config, directory
 
 

@@ -99,6 +99,10 @@ class LearnedVAETokenizer(AutoencoderKLTokenizer):
 
         path = Path(path).expanduser()
         meta = read_metadata(path)
+        from arforcing.utils.digest import verify_weights
+
+        for file in sorted(path.glob("*.safetensors")):
+            verify_weights(file, unrecorded=False)  # against tokenizer.json's "files"
         vae = AutoencoderKL.from_pretrained(path, low_cpu_mem_usage=False)
         super().__init__(
             vae,
@@ -126,9 +130,13 @@ def read_metadata(path: str | Path) -> dict:
         raise TokenizerUnavailableError(
             f"learned-vae: {meta_file} is missing; {path} was not written by `arforcing tokenizer train`"
         )
-    meta = json.loads(meta_file.read_text())
-    if meta.get("format") != FORMAT:
-        raise ValueError(f"learned-vae: {meta_file} has format {meta.get('format')!r}, expected {FORMAT!r}")
+    try:
+        meta = json.loads(meta_file.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"learned-vae: {meta_file}: not valid JSON ({err}); the file is truncated or garbled") from err
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        got = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
+        raise ValueError(f"learned-vae: {meta_file} has format {got!r}, expected {FORMAT!r}")
     for key in ("scale_factor", "shift_factor", "image_size", "config"):
         if key not in meta:
             raise ValueError(f"learned-vae: {meta_file} lacks the key {key!r}")
@@ -157,6 +165,8 @@ def save_learned_vae(
             shutil.rmtree(leftover)
     vae.register_to_config(scaling_factor=float(scale_factor), shift_factor=float(shift_factor))
     vae.save_pretrained(partial, safe_serialization=True)
+    from arforcing.utils.digest import file_record
+
     meta = {
         "format": FORMAT,
         "scale_factor": float(scale_factor),
@@ -166,6 +176,7 @@ def save_learned_vae(
         "config": asdict(config),
         "params": int(sum(p.numel() for p in vae.parameters())),
         **(extra or {}),
+        "files": {f.name: file_record(f) for f in sorted(partial.glob("*.safetensors"))},
     }
     atomic_write_json(partial / METADATA_FILE, meta)
     if out.exists():

@@ -101,8 +101,12 @@ def load_autoencoder_kl(source: str, *, what: str, cache_dir: str | None = None)
     """
     from diffusers import AutoencoderKL  # lazy: heavy import
 
+    from arforcing.utils.digest import verify_weights
+
     path = Path(source).expanduser()
     if path.is_dir():
+        for file in sorted([*path.glob("*.safetensors"), *path.glob("vae/*.safetensors")]):
+            verify_weights(file, unrecorded=False)  # e.g. a hub-cache snapshot: its blob names the digest
         if (path / "config.json").is_file():
             return AutoencoderKL.from_pretrained(path, low_cpu_mem_usage=False)
         if (path / "vae" / "config.json").is_file():
@@ -113,10 +117,28 @@ def load_autoencoder_kl(source: str, *, what: str, cache_dir: str | None = None)
         )
     if _looks_like_path(source):
         raise TokenizerUnavailableError(f"{what}: VAE directory {path} does not exist")
+    _verify_cached(source, cache_dir)
     try:
         return AutoencoderKL.from_pretrained(source, cache_dir=cache_dir, low_cpu_mem_usage=False)
     except Exception as err:  # hub errors come as OSError, ValueError or huggingface_hub types
         raise TokenizerUnavailableError(_offline_help(source, what, err)) from err
+
+
+def _verify_cached(repo_id: str, cache_dir: str | None) -> None:
+    """Check the weights of `repo_id` already in the hub cache against their blob digests."""
+    from arforcing.utils.digest import verify_weights
+
+    try:
+        from huggingface_hub import try_to_load_from_cache
+    except ImportError:  # pragma: no cover
+        return
+    for name in ("diffusion_pytorch_model.safetensors", "vae/diffusion_pytorch_model.safetensors"):
+        try:
+            found = try_to_load_from_cache(repo_id, name, cache_dir=cache_dir)
+        except Exception:  # an id the hub library refuses: from_pretrained reports it
+            return
+        if isinstance(found, str):
+            verify_weights(found, unrecorded=False)
 
 
 def _offline_help(repo_id: str, what: str, err: Exception) -> str:

@@ -9,8 +9,6 @@ from __future__ import annotations
 from typing import Any
 
 import torch
-from safetensors.torch import load_file
-
 from arforcing.assemble import build_diffusion, build_model, open_weights
 from arforcing.config import Config
 
@@ -36,8 +34,11 @@ def load_init_state(cfg: Config, model: torch.nn.Module | None = None) -> dict[s
     if kind == "scratch":
         return None
     if kind == "ours":
-        source = open_weights(path)
-        state = {"model": load_file(str(source.model)), "ema": load_file(str(source.ema or source.model))}
+        from arforcing.models.checkpoint import read_weights
+
+        source = open_weights(path)  # digests verified, unreadable files named, by read_weights
+        state = {"model": read_weights(source.model)}
+        state["ema"] = read_weights(source.ema) if source.ema is not None else dict(state["model"])
     elif kind == "nwm":
         from arforcing.models.checkpoint import load_nwm_checkpoint
 
@@ -47,7 +48,12 @@ def load_init_state(cfg: Config, model: torch.nn.Module | None = None) -> dict[s
     else:
         raise ValueError(f"init.kind = {kind!r}: expected scratch, ours or nwm")
     if model is not None:
+        from arforcing.models.checkpoint import check_state_dict
+
         state = {k: _fill_new_modules(v, model, path) for k, v in state.items()}
+        for key, weights in state.items():  # another model size: named here, not a load_state_dict traceback
+            check_state_dict(model, weights, f"init.path = {path} ({key} weights; the run builds model.name = "
+                                             f"{cfg.model.name})")
     return state
 
 

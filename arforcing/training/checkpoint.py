@@ -27,7 +27,6 @@ newer one is complete.
 from __future__ import annotations
 
 import errno
-import hashlib
 import json
 import os
 import re
@@ -38,10 +37,12 @@ from typing import Any, Iterator
 
 import torch
 from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
 
 from arforcing.models.checkpoint import CheckpointError
-from arforcing.utils.io import DiskFullError, atomic_path, atomic_write_json, atomic_write_text
+from arforcing.utils.digest import CHECKPOINT_HINT, DigestRecord, file_record, verify_weights
+from arforcing.utils.digest import sha256_file  # noqa: F401  (the digest of every checkpoint file)
+from arforcing.utils.io import DiskFullError, atomic_save_safetensors, atomic_write_json, atomic_write_text
 
 STEP_DIR = re.compile(r"^step_(\d{8})$")
 
@@ -51,13 +52,7 @@ def step_dir_name(step: int) -> str:
 
 
 def save_tensors(path: Path, tensors: dict[str, torch.Tensor]) -> None:
-    with atomic_path(path) as tmp:
-        try:
-            save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, str(tmp))
-        except SafetensorError as err:  # safetensors reports I/O errors as its own type
-            if "No space left" in str(err) or "code: 28" in str(err):
-                raise DiskFullError(errno.ENOSPC, f"disk full while writing {path}") from err
-            raise
+    atomic_save_safetensors(path, {k: v.detach().contiguous().cpu() for k, v in tensors.items()})
 
 
 def load_tensors(path: Path) -> dict[str, torch.Tensor]:
@@ -70,19 +65,11 @@ def load_tensors(path: Path) -> dict[str, torch.Tensor]:
                               "garbled") from err
 
 
-def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def file_digests(ckpt_dir: Path) -> dict[str, dict[str, Any]]:
     """{relative path: {"sha256", "bytes"}} of every file of a checkpoint except state.json."""
     out = {}
     for path in sorted(p for p in ckpt_dir.rglob("*") if p.is_file() and p.name != "state.json"):
-        out[path.relative_to(ckpt_dir).as_posix()] = {"sha256": sha256_file(path), "bytes": path.stat().st_size}
+        out[path.relative_to(ckpt_dir).as_posix()] = file_record(path)
     return out
 
 
@@ -98,22 +85,19 @@ def read_state(ckpt_dir: Path) -> dict[str, Any]:
 
 
 def verify_checkpoint(ckpt_dir: Path, state: dict[str, Any] | None = None) -> None:
-    """Check every file against the SHA-256 recorded in state.json; raise CheckpointError naming it.
+    """Check every file against the SHA-256 recorded in state.json (`verify_weights`, which names the
+    file); a listed file that is missing raises CheckpointError.
 
     Checkpoints written before digests were recorded (no "files" in state.json) pass unchecked.
     """
     state = read_state(ckpt_dir) if state is None else state
+    manifest = ckpt_dir / "state.json"
     for rel, want in (state.get("files") or {}).items():
         path = ckpt_dir / rel
         if not path.is_file():
-            raise CheckpointError(f"{path}: listed in {ckpt_dir / 'state.json'} but missing")
-        size = path.stat().st_size
-        if size != want["bytes"]:
-            raise CheckpointError(f"{path}: {size} bytes, state.json records {want['bytes']} (truncated or "
-                                  "replaced)")
-        if sha256_file(path) != want["sha256"]:
-            raise CheckpointError(f"{path}: SHA-256 differs from the one recorded in state.json (the file "
-                                  "was corrupted after it was written)")
+            raise CheckpointError(f"{path}: listed in {manifest} but missing")
+        verify_weights(path, DigestRecord(manifest, sha256=want.get("sha256"), bytes=want.get("bytes"),
+                                          hint=CHECKPOINT_HINT))
 
 
 def complete_checkpoints(ckpt_root: Path) -> list[tuple[int, Path]]:

@@ -11,7 +11,10 @@ Before the trainer writes anything into DIR, `start_run`:
    damaged one is renamed `step_XXXXXXXX.corrupt` (kept for inspection, never pruned or resumed);
 4. refuses a directory that has a training record (metrics.jsonl) but no checkpoint: resuming is
    impossible there and a fresh start would overwrite that record. `restart=True` starts from step 0
-   after moving metrics.jsonl, checkpoints/, tb/ and config.yaml to `DIR/previous/<UTC time>/`;
+   after moving metrics.jsonl, checkpoints/, tb/ and config.yaml to `DIR/previous/<UTC time>/`.
+   A run killed before its first checkpoint was due (every recorded step is before the first
+   multiple of `checkpoint.every` and before `train.max_steps`) lost nothing a checkpoint would
+   have kept: it starts again from step 0, moving its record aside the same way, and says so;
 5. compares the config with the checkpoint's. Fields that do not change what is trained
    (`RESUMABLE_FIELDS`) may differ; any other difference is refused with the list of changed fields,
    unless `allow_config_change=True`: then the change is recorded, with its step, in the
@@ -37,6 +40,7 @@ import yaml
 from arforcing.config import Config, config_to_dict
 from arforcing.models.checkpoint import CheckpointError
 from arforcing.training import checkpoint as ckpt
+from arforcing.utils.digest import CorruptWeightsError
 
 LOCK_NAME = "train.lock"
 RESUME_CHOICES = ("latest", "previous-valid")
@@ -50,6 +54,12 @@ RESUMABLE_FIELDS = frozenset({
 
 class RunDirError(ValueError):
     """A run directory that cannot be used as asked; the message names what is wrong and the way out."""
+
+
+class DamagedCheckpointError(RunDirError):
+    """The checkpoint to resume from has a file whose digest differs from its record (exit 1)."""
+
+    exit_code = 1
 
 
 class RunLockedError(RunDirError):
@@ -189,6 +199,19 @@ def history_steps(out_dir: Path) -> list[int]:
     return steps
 
 
+def first_checkpoint_step(out_dir: Path, cfg: Config) -> int:
+    """The step of the first checkpoint of the run in DIR: the first multiple of `checkpoint.every`,
+    or `train.max_steps` if sooner, as recorded in DIR/config.yaml (the running config otherwise)."""
+    every, max_steps = cfg.checkpoint.every, cfg.train.max_steps
+    try:
+        recorded = yaml.safe_load((out_dir / "config.yaml").read_text())
+        every = int(recorded["checkpoint"]["every"])
+        max_steps = int(recorded["train"]["max_steps"])
+    except (OSError, ValueError, TypeError, KeyError, yaml.YAMLError):
+        pass
+    return max(1, min(every, max_steps))
+
+
 def archive_previous(out_dir: Path) -> str | None:
     """Move the old record of a run to DIR/previous/<UTC time>/; returns a note, or None if nothing moved."""
     names = [n for n in ("metrics.jsonl", "checkpoints", "tb", "config.yaml") if (out_dir / n).exists()]
@@ -206,12 +229,13 @@ def archive_previous(out_dir: Path) -> str | None:
 def _checkpoint_or_error(found: Path) -> dict[str, Any]:
     try:
         return ckpt.read_checkpoint(found)
-    except (CheckpointError, FileNotFoundError) as err:
+    except (CheckpointError, CorruptWeightsError, FileNotFoundError) as err:
         earlier = [d.name for _, d in ckpt.complete_checkpoints(found.parent) if d.name != found.name]
         hint = (f"pass --resume-from previous-valid to resume from the newest intact earlier checkpoint "
                 f"(present: {', '.join(earlier)})" if earlier else "no earlier checkpoint exists; pass --restart "
                 "to start again from step 0 (the old record is kept under previous/)")
-        raise RunDirError(f"cannot resume from {found}: {err}; {hint}") from err
+        cls = DamagedCheckpointError if isinstance(err, CorruptWeightsError) else RunDirError
+        raise cls(f"cannot resume from {found}: {err}; {hint}") from err
 
 
 def _previous_valid(ckpt_root: Path, notes: list[str]) -> tuple[Path | None, dict | None]:
@@ -219,7 +243,7 @@ def _previous_valid(ckpt_root: Path, notes: list[str]) -> tuple[Path | None, dic
     for _, directory in reversed(found):
         try:
             saved = ckpt.read_checkpoint(directory)
-        except (CheckpointError, FileNotFoundError) as err:
+        except (CheckpointError, CorruptWeightsError, FileNotFoundError) as err:
             aside = directory.with_name(directory.name + ".corrupt")
             os.replace(directory, aside)
             notes.append(f"skipped the damaged checkpoint {directory} ({err}); renamed it {aside.name}")
@@ -315,6 +339,13 @@ def _decide(start: RunStart, out_dir: Path, cfg: Config, restart: bool, allow: b
         start.saved = _checkpoint_or_error(start.checkpoint) if start.checkpoint is not None else None
     if start.saved is None:
         steps = history_steps(out_dir)
+        first = first_checkpoint_step(out_dir, cfg)
+        if steps and max(steps) < first:
+            note = archive_previous(out_dir)
+            start.notes.append(f"no checkpoint was due yet (metrics.jsonl records steps up to {max(steps)}, the first "
+                               f"checkpoint is at step {first}): starting again from step 0"
+                               + (f" ({note.split('; ')[0].removeprefix('restart: ')})" if note else ""))
+            return
         if steps:
             where = "is missing" if not ckpt_root.exists() else "holds no complete checkpoint"
             raise RunDirError(
@@ -324,6 +355,8 @@ def _decide(start: RunStart, out_dir: Path, cfg: Config, restart: bool, allow: b
                 "metrics.jsonl, tb/ and config.yaml are moved to previous/)")
         return
     state = start.saved["state"]
+    if resume_from != "previous-valid":  # previous-valid already said which checkpoint it took
+        start.notes.append(f"resuming from step {int(state['step'])} ({start.checkpoint})")
     start.config_changes = list(state.get("config_changes") or [])
     change = check_config_change(start.checkpoint, state, cfg, allow)
     if change is not None:

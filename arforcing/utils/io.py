@@ -66,3 +66,21 @@ def atomic_write_json(path: str | os.PathLike, obj: Any, indent: int = 2) -> Non
 def atomic_write_pickle(path: str | os.PathLike, obj: Any) -> None:
     # protocol 4 keeps files readable by the Python versions GNM/NWM tooling uses
     atomic_write_bytes(path, pickle.dumps(obj, protocol=4))
+
+
+def atomic_save_safetensors(path: str | os.PathLike, tensors: dict, metadata: dict[str, str] | None = None) -> None:
+    """`safetensors.torch.save_file`, atomically. safetensors reports write failures as its own
+    `SafetensorError`; a full disk becomes `DiskFullError` and any other failure an `OSError`, both
+    naming `path` (nothing was replaced)."""
+    from safetensors import SafetensorError
+    from safetensors.torch import save_file
+
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        try:
+            save_file(tensors, str(tmp), metadata=metadata)
+        except SafetensorError as err:
+            text = str(err)
+            if "No space left" in text or "code: 28" in text or "StorageFull" in text:
+                raise DiskFullError(errno.ENOSPC, f"disk full while writing {path} (nothing was replaced)") from err
+            raise OSError(errno.EIO, f"cannot write {path} ({text}); nothing was replaced") from err

@@ -135,6 +135,11 @@ def test_garbled_safetensors_in_a_model_dir_names_the_file(tmp_path, capsys):
     model = CDiT_models["CDiT-N/2"](input_size=8, context_size=2, in_channels=4)
     save_model(tmp_path / "m", model)
     (tmp_path / "m" / "model.safetensors").write_bytes(b"\xff" * 64)
+    assert main(["model", "info", str(tmp_path / "m")]) == 1  # config.json's digest record tells first
+    assert f"{tmp_path / 'm' / 'model.safetensors'}: 64 bytes, config.json records" in capsys.readouterr().err
+    config = json.loads((tmp_path / "m" / "config.json").read_text())
+    del config["files"]  # a directory written before digests were recorded
+    (tmp_path / "m" / "config.json").write_text(json.dumps(config))
     assert main(["model", "info", str(tmp_path / "m")]) == 2
     assert f"{tmp_path / 'm' / 'model.safetensors'}: not a readable safetensors file" in capsys.readouterr().err
 

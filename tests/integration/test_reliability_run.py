@@ -91,6 +91,50 @@ def test_history_without_checkpoint_is_refused_and_restart_keeps_the_old_record(
     assert [r["step"] for r in read_metrics(tmp_path / "metrics.jsonl")] == [1, 2]
 
 
+def test_a_run_killed_before_its_first_checkpoint_starts_again_from_step_0(tmp_path, monkeypatch, capsys):
+    from arforcing.training.trainer import Trainer
+
+    whole = tmp_path / "whole"
+    make_toy_run(whole, cfg(6, checkpoint__every=4)).fit()
+    out = tmp_path / "killed"
+    real_step = Trainer.train_step
+
+    def killed_at_step_3(self):
+        if self.step == 2:
+            raise KeyboardInterrupt  # as a kill: steps 1 and 2 are logged, no checkpoint was due (every=4)
+        return real_step(self)
+
+    monkeypatch.setattr(Trainer, "train_step", killed_at_step_3)
+    with pytest.raises(KeyboardInterrupt):
+        make_toy_run(out, cfg(6, checkpoint__every=4)).fit()
+    monkeypatch.undo()
+    assert [r["step"] for r in read_metrics(out / "metrics.jsonl")] == [1, 2] and not ckpt.complete_checkpoints(
+        out / "checkpoints")
+    capsys.readouterr()
+    make_toy_run(out, cfg(6, checkpoint__every=4)).fit()
+    err = capsys.readouterr().err
+    assert "no checkpoint was due yet" in err and "starting again from step 0" in err and "previous" in err
+    again, ref = read_metrics(out / "metrics.jsonl"), read_metrics(whole / "metrics.jsonl")
+    assert [r["step"] for r in again] == list(range(1, 7))
+    assert [r["loss"] for r in again] == [r["loss"] for r in ref]  # the same run as an uninterrupted one
+    (old,) = (out / "previous").iterdir()
+    assert [r["step"] for r in read_metrics(old / "metrics.jsonl")] == [1, 2]  # the old record is kept
+
+
+def test_a_run_whose_checkpoint_was_due_is_still_refused(tmp_path):
+    make_toy_run(tmp_path, cfg(4, checkpoint__every=2)).fit()
+    shutil.rmtree(tmp_path / "checkpoints")  # steps 1-4 recorded, checkpoints at 2 and 4 were due
+    with pytest.raises(RunDirError, match=r"records 4 steps.*--restart"):
+        make_toy_run(tmp_path, cfg(4, checkpoint__every=2)).fit()
+
+
+def test_resume_says_from_which_step(tmp_path, capsys):
+    make_toy_run(tmp_path, cfg(2)).fit()
+    capsys.readouterr()
+    make_toy_run(tmp_path, cfg(4)).fit()
+    assert f"resuming from step 2 ({tmp_path / 'checkpoints' / 'step_00000002'})" in capsys.readouterr().err
+
+
 def test_log_is_truncated_only_to_a_checkpoint_that_exists(tmp_path):
     make_toy_run(tmp_path, cfg(4, checkpoint__every=2, checkpoint__keep_every=2)).fit()
     shutil.rmtree(tmp_path / "checkpoints" / "step_00000004")  # latest is gone, step 2 remains
@@ -221,7 +265,7 @@ def test_disk_full_during_a_checkpoint_names_it_and_cleans_up(tmp_path, monkeypa
     def full(*args, **kwargs):
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr(ckpt, "save_file", full)
+    monkeypatch.setattr("safetensors.torch.save_file", full)
     with pytest.raises(DiskFullError, match="disk full while writing"):
         make_toy_run(tmp_path, cfg(2)).fit()
     assert not list((tmp_path / "checkpoints").glob(".tmp-*")) and not list(tmp_path.rglob("*.tmp"))

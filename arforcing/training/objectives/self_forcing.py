@@ -126,11 +126,10 @@ class SelfForcingObjective(Objective):
                               "set init.kind = ours or nwm and init.path (init.kind = scratch gives none)")
         pretrained = state["model"]  # the weights G starts from: critic == teacher at step 0
         if self.cfg.teacher_init:
-            from safetensors.torch import load_file
-
             from arforcing.assemble import open_weights
+            from arforcing.models.checkpoint import read_weights
 
-            pretrained = load_file(str(open_weights(self.cfg.teacher_init).model))
+            pretrained = read_weights(open_weights(self.cfg.teacher_init).model)  # digest verified
         self.teacher = copy_with_weights(model, pretrained, device).eval().requires_grad_(False)
         self.critic = copy_with_weights(model, pretrained, device).train()
         self.critic_optimizer = torch.optim.AdamW(
