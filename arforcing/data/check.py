@@ -39,6 +39,7 @@ from arforcing.data.format import (
     verify_jpeg,
 )
 from arforcing.data.registry import DatasetSpec, UnknownDatasetError, aliases_of, get_dataset
+from arforcing.utils.paths import PathEscapeError
 
 SPLITS = ("train", "test")
 SPACING_WARN_RATIO = 2.0  # warn when the median step is more than 2x off the registered spacing
@@ -49,7 +50,9 @@ NWM_IMAGE_SIZE = 224  # the SD-VAE's input at NWM's setting
 
 @dataclass
 class Problem:
-    kind: str  # missing_frame, corrupt_jpeg, traj_data, length_mismatch, too_short, split, eval_index, dataset, spacing, resolution
+    # missing_frame, corrupt_jpeg, traj_data, length_mismatch, too_short, split, eval_index, dataset, spacing,
+    # resolution, yaw_units, path (a trajectory directory that links outside the dataset)
+    kind: str
     where: str  # file, directory or "index entry" the problem is about
     message: str
     trajectory: str | None = None
@@ -287,11 +290,18 @@ def check_dataset(
     yaw_min, yaw_max = np.inf, -np.inf
     names = paths.trajectory_names()
     report.trajectories = len(names)
+    if not names:
+        problems.append(Problem("dataset", str(paths.data_dir), "holds no trajectories (no sub-directories with "
+                                "frames and traj_data.pkl): nothing to train or evaluate on", skippable=False))
     min_len = context_size + horizon
     pool = ThreadPoolExecutor(max_workers=workers) if workers > 0 else None
     try:
         for name in progress(names) if progress else names:
-            traj_dir = paths.traj_dir(name)
+            try:
+                traj_dir = paths.traj_dir(name)
+            except PathEscapeError as err:
+                problems.append(Problem("path", str(paths.data_dir / name), str(err), name))
+                continue
             n_problems = len(problems)
             n_poses = None
             try:
@@ -299,6 +309,15 @@ def check_dataset(
                 n_poses = len(position)
             except (DataFormatError, FileNotFoundError) as err:
                 problems.append(Problem("traj_data", str(traj_dir / TRAJ_DATA), str(err).split(": ", 1)[-1], name))
+            else:
+                own = _turns(yaw)
+                if own.size and float(np.median(own)) > MAX_MEDIAN_TURN:  # this trajectory alone in degrees
+                    med = float(np.median(own))
+                    problems.append(Problem("yaw_units", str(traj_dir / TRAJ_DATA), f"median yaw change {med:.3g} per "
+                                            f"frame is {med / MAX_MEDIAN_TURN:.0f}x the plausible maximum "
+                                            f"{MAX_MEDIAN_TURN} rad/frame (yaw range [{float(yaw.min()):.4g}, "
+                                            f"{float(yaw.max()):.4g}]); yaw must be in radians: is it in degrees? "
+                                            "(convert with np.deg2rad)", name))
             frame_problems, n_found = _check_frames(traj_dir, name, n_poses, decode, pool)
             problems.extend(frame_problems)
             report.frames += n_found

@@ -30,6 +30,7 @@ import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from arforcing.utils.io import atomic_write_pickle, atomic_write_text
+from arforcing.utils.paths import PathEscapeError, check_component, child
 
 TRAJ_DATA = "traj_data.pkl"
 FRAME_EXT = ".jpg"
@@ -286,8 +287,15 @@ def read_split(path: str | os.PathLike) -> list[str]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: split file does not exist (expected one trajectory name per line)")
-    names = [line.strip() for line in path.read_text(encoding="utf-8-sig").splitlines()]
-    names = [n for n in names if n]
+    lines = [(i, line.strip()) for i, line in enumerate(path.read_text(encoding="utf-8-sig").splitlines(), 1)]
+    names = []
+    for number, name in lines:
+        if not name:
+            continue
+        try:  # an entry names one trajectory directory inside the dataset's folder
+            names.append(check_component(name, "split entry"))
+        except PathEscapeError as err:
+            raise DataFormatError(f"{path}:{number}: {err}") from None
     seen: set[str] = set()
     for name in names:
         if name in seen:
@@ -300,8 +308,12 @@ def write_split(path: str | os.PathLike, names: Iterable[str]) -> None:
     """Atomically write a `traj_names.txt`."""
     names = list(names)
     for name in names:
-        if not name or "\n" in name or name != name.strip() or "/" in name:
-            raise DataFormatError(f"{path}: invalid trajectory name {name!r} (non-empty, no '/', no surrounding space)")
+        try:
+            check_component(name, "trajectory name")
+        except PathEscapeError as err:
+            raise DataFormatError(f"{path}: invalid {err}") from None
+        if "\n" in name:
+            raise DataFormatError(f"{path}: invalid trajectory name {name!r} (no line breaks)")
     if len(set(names)) != len(names):
         raise DataFormatError(f"{path}: duplicate trajectory names; expected unique names")
     atomic_write_text(path, "".join(f"{n}\n" for n in names))
@@ -366,7 +378,7 @@ class DatasetPaths:
         split_name: str | None = None,
     ) -> None:
         self.root = Path(root)
-        self.dataset = dataset
+        self.dataset = check_component(dataset, "dataset name")  # ROOT/<dataset>, <splits>/<dataset>
         self.splits_root = Path(splits) if splits is not None else self.root / "data_splits"
         self.split_name = split_name
 
@@ -381,7 +393,8 @@ class DatasetPaths:
         return _named_folder(self.splits_root, self.dataset)
 
     def traj_dir(self, name: str) -> Path:
-        return self.data_dir / name
+        """`data_dir/name`; a name that is not one component inside `data_dir` is refused (PathEscapeError)."""
+        return child(self.data_dir, name, "trajectory")
 
     def split_file(self, split: str) -> Path:
         return self.splits_dir / split / SPLIT_FILE

@@ -24,6 +24,7 @@ from pathlib import Path
 import yaml
 
 from arforcing.utils.io import atomic_write_text
+from arforcing.utils.paths import check_component
 
 DATASETS_FILE = "datasets.yaml"
 ACTION_MIN = (-2.5, -4.0)
@@ -52,7 +53,8 @@ class DatasetSpec:
 
     def __post_init__(self) -> None:
         where = f"dataset {self.name!r}"
-        if not isinstance(self.name, str) or not self.name or any(c in self.name for c in "/\\ \n"):
+        check_component(self.name, "dataset name")  # it becomes ROOT/<name> and data_splits/<name>
+        if any(c in self.name for c in " \n"):
             raise ValueError(f"{where}: name must be a non-empty string without '/', '\\\\' or spaces")
         object.__setattr__(self, "metric_waypoint_spacing", _positive(self.metric_waypoint_spacing, where, "metric_waypoint_spacing"))
         object.__setattr__(self, "fps", _positive(self.fps, where, "fps"))
