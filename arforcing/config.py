@@ -408,6 +408,10 @@ def validate(cfg: Config, source: str = "config") -> None:
         raise ConfigError(f"{source}: {err}") from None
 
 
+# a documented cap: one sample holds goals_per_obs target frames (docs/reliability.md, "Resources")
+MAX_GOALS_PER_OBS = 4096
+
+
 def _validate(cfg: Config) -> None:
     positive = {
         "train.batch_size": cfg.train.batch_size,
@@ -437,6 +441,40 @@ def _validate(cfg: Config) -> None:
         raise ConfigError(f"model.action_scale = {cfg.model.action_scale}: expected a finite number > 0")
     if len(cfg.optim.betas) != 2:
         raise ConfigError(f"optim.betas = {cfg.optim.betas}: expected two values")
+    for i, beta in enumerate(cfg.optim.betas):
+        if not 0.0 <= beta < 1.0:  # also false for NaN; Adam's running averages need a decay in [0, 1)
+            raise ConfigError(f"optim.betas = {cfg.optim.betas}: beta{i + 1} = {beta}: expected a value in [0, 1)")
+    non_negative = {
+        "checkpoint.keep_every": cfg.checkpoint.keep_every,
+        "data.cache_frames": cfg.data.cache_frames,
+        "data.num_workers": cfg.data.num_workers,
+        "data.pixel_resolution": cfg.data.pixel_resolution,
+        "train.num_threads": cfg.train.num_threads,
+        "optim.warmup_steps": cfg.optim.warmup_steps,
+        "log.image_every": cfg.log.image_every,
+    }
+    for key, value in non_negative.items():
+        if value < 0:
+            raise ConfigError(f"{key} = {value}: expected an integer >= 0 (0: off or the default)")
+    if cfg.data.traj_stride < 1:
+        raise ConfigError(f"data.traj_stride = {cfg.data.traj_stride}: expected a positive integer")
+    if cfg.data.image_size < 1:
+        raise ConfigError(f"data.image_size = {cfg.data.image_size}: expected a positive number of pixels")
+    if cfg.data.min_goal > cfg.data.max_goal:
+        raise ConfigError(f"data.min_goal = {cfg.data.min_goal} > data.max_goal = {cfg.data.max_goal}: expected "
+                          "min_goal <= max_goal")
+    if cfg.data.goals_per_obs > MAX_GOALS_PER_OBS:
+        raise ConfigError(f"data.goals_per_obs = {cfg.data.goals_per_obs}: at most {MAX_GOALS_PER_OBS} targets per "
+                          "context (each is one more frame per sample in every batch)")
+    from arforcing.utils.paths import PathEscapeError, check_component
+
+    if not cfg.data.datasets:
+        raise ConfigError("data.datasets is empty: name at least one dataset under data.root")
+    for name in cfg.data.datasets:
+        try:
+            check_component(name, "dataset name")
+        except PathEscapeError as err:
+            raise ConfigError(f"data.datasets: {err}") from None
     cfg.objective.validate(cfg)
     if cfg.init.kind != "scratch" and not cfg.init.path:
         raise ConfigError(f"init.kind = {cfg.init.kind!r} needs init.path")

@@ -164,7 +164,7 @@ def build_latent_cache(
     }
     meta_file = out / META
     if meta_file.is_file():
-        meta = json.loads(meta_file.read_text())
+        meta = _read_json(meta_file)
         for key in _CHECKED:
             if meta.get(key) != wanted[key]:
                 if key == "trajectories_digest":
@@ -181,9 +181,9 @@ def build_latent_cache(
         _create_arrays(out, trajs, meta)
         atomic_write_json(meta_file, meta)  # written last: its presence means the arrays exist
 
-    index = json.loads((out / INDEX).read_text())
-    latents = np.load(out / LATENTS, mmap_mode="r+")
-    done = np.load(out / DONE, mmap_mode="r+")
+    index = _read_json(out / INDEX)
+    latents = _map(out / LATENTS, "r+")
+    done = _map(out / DONE, "r+")
     todo = [i for i in range(len(trajs)) if not done[i]]
     if len(todo) < len(trajs):
         log(f"resuming latent cache {out}: {len(trajs) - len(todo)} of {len(trajs)} trajectories already encoded")
@@ -227,6 +227,34 @@ def _verify_data(path: Path, meta: dict, names: list[str], paths: DatasetPaths |
         raise StaleCacheError(f"latent cache {path} is stale: the data it was built from changed: {err}") from err
     if digest != meta.get("trajectories_digest"):
         raise StaleCacheError(_changed_message(path, paths.data_dir, meta, each))
+
+
+def _read_json(path: Path) -> dict:
+    """A cache's JSON file; a garbled or cut one is named, with the way out."""
+    try:
+        doc = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: missing; the latent cache {path.parent} is incomplete: rebuild it with "
+                                "`arforcing tokenizer encode`") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise DataFormatError(f"{path}: not valid JSON ({err}); the latent cache {path.parent} is damaged: delete it "
+                              "and run `arforcing tokenizer encode` again") from None
+    if not isinstance(doc, dict):
+        raise DataFormatError(f"{path}: expected a JSON object, got {type(doc).__name__}; the latent cache "
+                              f"{path.parent} is damaged: delete it and run `arforcing tokenizer encode` again")
+    return doc
+
+
+def _map(path: Path, mode: str = "r") -> np.ndarray:
+    """A cache array as a memmap; a truncated or garbled .npy is named, with the way out."""
+    try:
+        return np.load(path, mmap_mode=mode)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: missing; the latent cache {path.parent} is incomplete: rebuild it with "
+                                "`arforcing tokenizer encode`") from None
+    except (ValueError, OSError, EOFError) as err:
+        raise DataFormatError(f"{path}: not a readable .npy array ({err}); it is truncated or garbled: delete "
+                              f"{path.parent} and run `arforcing tokenizer encode` again") from None
 
 
 def _batch_seed(seed: int, traj_pos: int, batch_start: int) -> int:
@@ -282,7 +310,7 @@ class LatentCache:
             raise FileNotFoundError(
                 f"{path}: not a latent cache (no {META}); build one with `arforcing tokenizer encode ... --out {path}`"
             )
-        meta = json.loads(meta_file.read_text())
+        meta = _read_json(meta_file)
         if meta.get("format") != CACHE_FORMAT:
             raise ValueError(f"{meta_file}: format {meta.get('format')!r}, expected {CACHE_FORMAT!r}")
         if not meta.get("complete"):
@@ -294,7 +322,14 @@ class LatentCache:
             raise StaleCacheError(_stale_message(path, "tokenizer_identity", meta["tokenizer_identity"], tokenizer.identity()))
         if image_size is not None and int(image_size) != meta["image_size"]:
             raise StaleCacheError(_stale_message(path, "image_size", meta["image_size"], int(image_size)))
-        index = json.loads((path / INDEX).read_text())
+        index = _read_json(path / INDEX)
+        n_frames = meta.get("n_frames")
+        for name, width in ((LATENTS, None), (POSES, 3)):  # a cut or replaced array is named now, not mid-run
+            array = _map(path / name)
+            if (isinstance(n_frames, int) and array.shape[0] != n_frames) or (width and array.shape[1:] != (width,)):
+                raise DataFormatError(f"{path / name}: shape {array.shape}, but {meta_file} records {n_frames} frames; "
+                                      f"the cache is damaged: rebuild it (delete {path} and run `arforcing tokenizer "
+                                      "encode` again)")
         if verify_data:
             _verify_data(path, meta, list(index), paths, log)
         return cls(path, meta, index)
@@ -306,13 +341,13 @@ class LatentCache:
     @property
     def latents(self) -> np.ndarray:
         if self._latents is None:
-            self._latents = np.load(self.path / LATENTS, mmap_mode="r")
+            self._latents = _map(self.path / LATENTS)
         return self._latents
 
     @property
     def poses(self) -> np.ndarray:
         if self._poses is None:
-            self._poses = np.load(self.path / POSES, mmap_mode="r")
+            self._poses = _map(self.path / POSES)
         return self._poses
 
     # -- the FrameSource-shaped API -------------------------------------------------------------

@@ -271,6 +271,13 @@ def evaluate_plan(
         tasks, trajs, info = load_planning_tasks(paths, model.context_size, split=split, index=index, limit=limit)
         frames = [horizon_frames(s, spec.fps) for s in config.horizons_s]
         tasks_by_h = {h: [t for t in tasks if t.curr + h < trajs[t.traj].n_frames] for h in frames}
+        for seconds, h in zip(config.horizons_s, frames):
+            if not tasks_by_h[h]:  # an empty horizon would be reported with no samples, as if it were scored
+                room = max((trajs[t.traj].n_frames - 1 - t.curr for t in tasks), default=0)
+                raise ValueError(
+                    f"--horizons {seconds:g}: a {seconds:g} s horizon is {h} frames at {spec.fps:g} fps, but no sample "
+                    f"of {info['source']} ({len(tasks)} samples) has more than {room} frames after its current "
+                    f"frame, so nothing could be scored; choose a horizon of at most {room / spec.fps:g} s")
     check_compatible(model, trajs, dataset)
     cost = build_cost(config.cost, decode=partial(model.tokenizer.decode, size=model.image_size),
                       alexnet_weights=alexnet_weights, device=model.device, lpips_module=lpips_module)

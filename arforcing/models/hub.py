@@ -45,8 +45,10 @@ class HubUnavailableError(CheckpointError, FileNotFoundError):
 
 
 def looks_like_repo_id(text: str) -> bool:
-    """`owner/name` with no path of that name on disk (a local path always wins)."""
-    return bool(_REPO_ID.match(text)) and not Path(text).exists()
+    """`owner/name` with no path of that name on disk (a local path always wins), and whose `owner`
+    is no local directory either: `runs/nonexistent` next to a `runs/` folder is a missing local
+    run, not a hub repository."""
+    return bool(_REPO_ID.match(text)) and not Path(text).exists() and not Path(text.split("/", 1)[0]).is_dir()
 
 
 def _instructions(repo_id: str, filename: str | None, local_hint: str) -> str:
@@ -121,8 +123,11 @@ def model_dir(source: str | os.PathLike, *, revision: str | None = None,
     path = Path(source)
     if path.exists() or not looks_like_repo_id(str(source)):
         return path
-    config = hub_file(str(source), CONFIG_FILE, revision=revision, cache_dir=cache_dir,
-                      local_hint="pass DIR as the model")
+    try:
+        config = hub_file(str(source), CONFIG_FILE, revision=revision, cache_dir=cache_dir,
+                          local_hint="pass DIR as the model")
+    except HubUnavailableError as err:
+        raise HubUnavailableError(f"{source}: no such local directory, and as a hub repository: {err}") from err
     _, raw = read_model_config(config.parent)
     for name in {MODEL_FILE, raw.get("ema_file") or MODEL_FILE}:
         hub_file(str(source), name, revision=revision, cache_dir=cache_dir, local_hint="pass DIR as the model")

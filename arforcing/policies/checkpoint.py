@@ -194,8 +194,15 @@ def read_restricted(path: str | Path) -> Any:
         if len(pkls) != 1:
             raise CheckpointError(f"{path}: expected one data.pkl in the archive, found {pkls}")
         prefix = pkls[0][: -len("data.pkl")]
-        with archive.open(pkls[0]) as f:
-            return RestrictedUnpickler(f, archive, prefix, str(path)).load()
+        try:
+            with archive.open(pkls[0]) as f:
+                return RestrictedUnpickler(f, archive, prefix, str(path)).load()
+        except pickle.UnpicklingError as err:  # a refused global names the file already
+            text = str(err)
+            raise CheckpointError(text if text.startswith(str(path)) else f"{path}: {text}") from None
+        except (EOFError, KeyError, ValueError, zipfile.BadZipFile, AttributeError, TypeError) as err:
+            raise CheckpointError(f"{path}: not a readable torch checkpoint ({type(err).__name__}: {err}); it may be "
+                                  "truncated or damaged") from None
 
 
 def stub_state_dict(module: _Stub, prefix: str = "") -> dict[str, torch.Tensor]:
@@ -237,6 +244,38 @@ def _shape(state: dict, key: str, path: Path) -> tuple[int, ...]:
     return tuple(state[key].shape)
 
 
+def _weights_only_reason(err: Exception) -> str:
+    """What torch's weights_only unpickler refused, without its advice to unpickle fully."""
+    lines = [line.strip() for line in str(err).splitlines() if line.strip()]
+    for line in lines:
+        if "WeightsUnpickler error:" in line:
+            return line.split("WeightsUnpickler error:", 1)[1].strip().split(". ")[0].rstrip(".")
+    plain = [line for line in lines if "weights_only" not in line and "torch.load" not in line]
+    return (plain[-1] if plain else type(err).__name__)[:300].rstrip(".")
+
+
+def _load_state_dict_file(path: Path) -> Any:
+    """`torch.load(weights_only=True)` of a published state dict, every failure one message naming the file."""
+    from arforcing.models.checkpoint import CheckpointError as ModelCheckpointError, _check_torch_container
+
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: checkpoint file does not exist")
+    try:
+        _check_torch_container(path)  # random bytes, text, a cut zip: said so by their first bytes
+    except ModelCheckpointError as err:
+        raise CheckpointError(str(err)) from None
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as err:
+        raise CheckpointError(
+            f"{path}: refused by torch.load(weights_only=True) ({_weights_only_reason(err)}). A published NoMaD "
+            "checkpoint is a plain state dict of tensors; this file holds other Python objects, which are "
+            "never unpickled here (unpickling can run code from the file)") from None
+    except (RuntimeError, EOFError, ValueError, zipfile.BadZipFile, KeyError) as err:
+        raise CheckpointError(f"{path}: not a readable PyTorch checkpoint ({_weights_only_reason(err)}); it may be "
+                              "truncated or damaged") from None
+
+
 def published_state(path: str | Path, kind: str) -> tuple[dict[str, torch.Tensor], PolicyConfig]:
     """State dict and matching published-size config of a GNM (`gnm_large.pth`) or NoMaD (`nomad.pth`) file.
 
@@ -252,12 +291,7 @@ def published_state(path: str | Path, kind: str) -> tuple[dict[str, torch.Tensor
         config = get_policy_config("gnm", context_size=k, len_traj_pred=out // 4, obs_encoding_size=enc,
                                    goal_encoding_size=goal)
     elif kind == "nomad":
-        if not path.is_file():
-            raise FileNotFoundError(f"{path}: checkpoint file does not exist")
-        try:
-            state = torch.load(path, map_location="cpu", weights_only=True)
-        except pickle.UnpicklingError as err:
-            raise CheckpointError(f"{path}: not loadable with weights_only=True ({err})") from err
+        state = _load_state_dict_file(path)
         if isinstance(state, dict) and isinstance(state.get("model"), dict):
             state = state["model"]
         if not isinstance(state, dict):

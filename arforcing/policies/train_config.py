@@ -119,15 +119,55 @@ def _set(cfg: PolicyTrainConfig, section: str, key: str, value: Any, source: str
     set_field(getattr(cfg, section), section, key, value, source, choices=_CHOICES)
 
 
-def policy_train_config_from_dict(data: dict, source: str = "<dict>", cfg: PolicyTrainConfig | None = None
-                                  ) -> PolicyTrainConfig:
+def policy_train_config_from_dict(data: dict, source: str = "<dict>", cfg: PolicyTrainConfig | None = None,
+                                  *, validate: bool = True) -> PolicyTrainConfig:
     cfg = cfg or PolicyTrainConfig()
     for section, values in data.items():
         if not isinstance(values, dict):
             raise ConfigError(f"{source}: section {section!r} must be a mapping, got {values!r}")
         for key, value in values.items():
             _set(cfg, section, key, value, source)
+    if validate:
+        validate_policy_train_config(cfg, source)
     return cfg
+
+
+def validate_policy_train_config(cfg: PolicyTrainConfig, source: str) -> None:
+    """Values the types allow but a run cannot use (ConfigError naming the field), checked before anything
+    is written."""
+    from arforcing.utils.paths import PathEscapeError, check_component
+
+    def fail(key: str, value: Any, want: str) -> None:
+        raise ConfigError(f"{source}: {key} = {value!r}: expected {want}")
+
+    for key, value in (("train.batch_size", cfg.train.batch_size), ("train.max_steps", cfg.train.max_steps),
+                       ("checkpoint.every", cfg.checkpoint.every), ("data.max_dist", cfg.data.max_dist)):
+        if value < 1:
+            fail(key, value, "a positive integer")
+    for key, value in (("checkpoint.keep_every", cfg.checkpoint.keep_every), ("data.cache_frames", cfg.data.cache_frames),
+                       ("data.num_workers", cfg.data.num_workers), ("train.num_threads", cfg.train.num_threads),
+                       ("optim.warmup_steps", cfg.optim.warmup_steps)):
+        if value < 0:
+            fail(key, value, "an integer >= 0")
+    o = cfg.optim
+    if not 0 < o.lr < float("inf"):
+        fail("optim.lr", o.lr, "a finite number > 0")
+    for key, value in (("optim.weight_decay", o.weight_decay), ("optim.grad_clip", o.grad_clip)):
+        if not 0 <= value < float("inf"):
+            fail(key, value, "a finite number >= 0")
+    if len(o.betas) != 2 or not all(0.0 <= b < 1.0 for b in o.betas):
+        fail("optim.betas", o.betas, "two values in [0, 1)")
+    if not 0.0 <= cfg.ema.decay <= 1.0:
+        fail("ema.decay", cfg.ema.decay, "a value in [0, 1]")
+    if not 0.0 <= cfg.loss.goal_mask_prob <= 1.0:
+        fail("loss.goal_mask_prob", cfg.loss.goal_mask_prob, "a probability in [0, 1]")
+    if not cfg.data.datasets:
+        fail("data.datasets", cfg.data.datasets, "at least one dataset under data.root")
+    for name in cfg.data.datasets:
+        try:
+            check_component(name, "dataset name")
+        except PathEscapeError as err:
+            raise ConfigError(f"{source}: data.datasets: {err}") from None
 
 
 def load_policy_train_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> PolicyTrainConfig:
@@ -137,10 +177,11 @@ def load_policy_train_config(path: str | Path, overrides: list[str] | tuple[str,
     data = yaml.safe_load(path.read_text()) or {}
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a YAML mapping of sections")
-    cfg = policy_train_config_from_dict(data, str(path))
+    cfg = policy_train_config_from_dict(data, str(path), validate=False)  # validated with the overrides
     for text in overrides:
         section, key, value = parse_override(text)
         _set(cfg, section, key, value, f"override {text!r}")
+    validate_policy_train_config(cfg, str(path) + (" with overrides" if overrides else ""))
     return cfg
 
 

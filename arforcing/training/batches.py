@@ -21,6 +21,27 @@ def epoch_permutation(n: int, seed: int, epoch: int) -> np.ndarray:
     return np.random.default_rng([seed, epoch]).permutation(n)
 
 
+def from_worker(err: BaseException) -> BaseException:
+    """The error a data-loader worker raised, as that worker's message alone.
+
+    torch re-raises a worker's exception with the worker's whole traceback as its message; an input
+    error (a corrupt JPEG, a missing frame) then reads as a traceback although it names its file.
+    Errors of other kinds (bugs) keep the traceback."""
+    text = str(err)
+    if "Original Traceback" not in text or "DataLoader worker" not in text:
+        return err
+    last = next((line for line in reversed(text.splitlines()) if line.strip()), "")
+    head, sep, message = last.partition(": ")
+    if sep and head.rsplit(".", 1)[-1] == type(err).__name__:
+        last = message
+    where = text.splitlines()[0].removeprefix(f"Caught {type(err).__name__} ").rstrip(".")
+    try:
+        clean = type(err)(f"{last} ({where})")
+    except TypeError:
+        return err
+    return clean
+
+
 class ResumableBatches:
     """Iterator of collated micro-batches; `epoch` and `position` say where the next one comes from."""
 
@@ -34,6 +55,10 @@ class ResumableBatches:
         self.epoch = epoch
         self.position = position
         self.num_workers = num_workers
+        if not isinstance(batch_size, int) or batch_size < 1:
+            raise ValueError(f"train.batch_size = {batch_size!r}: expected a positive integer")
+        if num_workers < 0:
+            raise ValueError(f"data.num_workers = {num_workers}: expected an integer >= 0")
         n = len(dataset)
         self.per_epoch = n // (batch_size * world_size)
         if self.per_epoch < 1:
@@ -69,7 +94,10 @@ class ResumableBatches:
             self._it = None
         if self._it is None:
             self._start_epoch()
-        batch = next(self._it)
+        try:
+            batch = next(self._it)
+        except (ValueError, OSError) as err:
+            raise from_worker(err) from None
         self.position += 1
         return batch
 

@@ -60,7 +60,9 @@ def load_init_state(cfg: Config, model: torch.nn.Module | None = None) -> dict[s
 def build_components(cfg: Config) -> dict[str, Any]:
     """model, diffusion, dataset, tokenizer, encode_frames, init_state for `Trainer(cfg, ...)`."""
     from arforcing.training.data import build_dataset
+    from arforcing.training.memory import check_training_memory
 
+    check_training_memory(cfg)  # before anything is built: a run that cannot fit is refused, fields named
     model = build_model(cfg)
     data = build_dataset(cfg)
     return {"model": model, "diffusion": build_diffusion(cfg), "init_state": load_init_state(cfg, model), **data}

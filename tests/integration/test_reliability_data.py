@@ -160,3 +160,55 @@ def test_cache_without_its_data_folder_opens_with_a_note(cached):
     os.replace(paths.data_dir, paths.root / "moved")
     LatentCache.open(cache, tokenizer=tok, image_size=16, log=notes.append)
     assert notes and "cannot be checked" in notes[0]
+
+
+# ----------------------------------------------------------------------------- the second sweep
+def test_an_empty_dataset_fails_the_check(tmp_path, capsys):
+    (tmp_path / "recon").mkdir()
+    report = check_dataset(tmp_path, "recon")
+    assert not report.ok and "dataset" in kinds(report)
+    assert main(["data", "check", str(tmp_path), "--dataset", "recon"]) == 1
+    out = capsys.readouterr().out
+    assert "holds no trajectories" in out and "FAILED" in out
+
+
+def test_one_trajectory_with_yaw_in_degrees_is_named(tmp_path):
+    for i in range(4):
+        write(tmp_path, f"t{i}", seed=i, degrees=i == 2)
+    report = check_dataset(tmp_path, "recon")
+    (p,) = [p for p in report.errors if p.kind == "yaw_units"]
+    assert p.trajectory == "t2" and "t2" in p.where and "is it in degrees?" in p.message
+    assert report.good_trajectories == 3
+
+
+def test_a_truncated_latents_file_is_named(cached):
+    paths, tok, cache = cached
+    latents = cache / "latents.npy"
+    latents.write_bytes(latents.read_bytes()[:200])
+    with pytest.raises(ValueError, match=rf"{latents}: .*truncated or garbled.*tokenizer encode"):
+        LatentCache.open(cache, tokenizer=tok, image_size=16)
+
+
+def test_a_garbled_cache_meta_json_is_named(cached):
+    paths, tok, cache = cached
+    meta = cache / "meta.json"
+    meta.write_text(meta.read_text()[:40])
+    with pytest.raises(ValueError, match=rf"{meta}: not valid JSON.*tokenizer encode"):
+        LatentCache.open(cache, tokenizer=tok, image_size=16)
+    with pytest.raises(ValueError, match=rf"{meta}: not valid JSON"):
+        build_latent_cache(paths, tok, 16, cache, batch_size=4, log=lambda m: None)
+
+
+def test_a_corrupt_jpeg_read_by_a_worker_is_named_without_a_traceback(tmp_path, capsys):
+    from test_trainer import SMOKE, write_nwm_dataset
+
+    root = write_nwm_dataset(tmp_path / "data", n_traj=2, T=20)
+    bad = root / "recon" / "traj_0" / "5.jpg"
+    bad.write_bytes(b"\xff\xd8\xff garbage, no JPEG")
+    args = ["train", "--config", str(SMOKE), "--out", str(tmp_path / "run"), f"data.root={root}",
+            "data.datasets=[recon]", "objective.name=parallel", "log.progress=false", "log.tensorboard=false",
+            "train.batch_size=16", "train.max_steps=3", "data.num_workers=2", "data.cache_frames=0"]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert str(bad) in err and "corrupt or truncated image" in err, err
+    assert "Traceback" not in err and "Original" not in err, err
