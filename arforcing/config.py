@@ -43,6 +43,9 @@ class ModelConfig:
     x0_residual: bool = False
     # actions are multiplied by this before NWM's sinusoidal embedding (1 = NWM's function)
     action_scale: float = 1.0
+    # training zeroes the action embedding of this share of samples, for classifier-free guidance on the
+    # action at sampling time (0 = NWM)
+    action_dropout: float = 0.0
 
     def options(self) -> dict:
         """The CDiT constructor arguments besides the size's architecture."""
@@ -109,6 +112,8 @@ class OptimConfig:
     warmup_steps: int = 0  # linear warm-up to lr, then constant
     grad_clip: float = 10.0  # 0 disables clipping
     grad_accum: int = 1  # micro-batches per optimizer step
+    # AdamW's fused kernel (torch.optim.AdamW(fused=True)); false: torch's default implementation
+    fused: bool = False
 
 
 @dataclass
@@ -134,6 +139,8 @@ class TrainConfig:
     distributed: str = "auto"  # auto (ddp when launched by torchrun) | none | ddp | fsdp
     num_threads: int = 0  # torch intra-op threads on CPU; 0 keeps torch's default
     eval_every: int = 0  # held-out diffusion loss every N optimizer steps (training/validation.py); 0: never
+    # torch.compile the training model in place (Module.compile: state_dict keys unchanged; not the EMA copy)
+    compile: bool = False
 
 
 @dataclass
@@ -437,6 +444,8 @@ def _validate(cfg: Config) -> None:
         raise ConfigError(f"ema.decay = {cfg.ema.decay}: expected a value in [0, 1]")
     if not 0.0 <= cfg.data.next_frame_share <= 1.0:
         raise ConfigError(f"data.next_frame_share = {cfg.data.next_frame_share}: expected a share in [0, 1]")
+    if not 0.0 <= cfg.model.action_dropout < 1.0:
+        raise ConfigError(f"model.action_dropout = {cfg.model.action_dropout}: expected a probability in [0, 1)")
     if not 0.0 < cfg.model.action_scale < float("inf"):
         raise ConfigError(f"model.action_scale = {cfg.model.action_scale}: expected a finite number > 0")
     if len(cfg.optim.betas) != 2:

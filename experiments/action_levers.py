@@ -38,14 +38,16 @@ def _train_envs(demo: Path) -> list[str]:
     return [e for e, info in manifest.items() if info["role"] == "train"]
 
 
-def _evaluate(demo: Path, run: Path, eval_dir: Path, horizons: tuple[float, ...], samples: int) -> list[str]:
+def _evaluate(demo: Path, run: Path, eval_dir: Path, horizons: tuple[float, ...], samples: int,
+              guidance: float = 1.0) -> list[str]:
     from arforcing.evaluation.visual import VisualEvalConfig, run_visual_eval
     from arforcing.evaluation.world_model import CheckpointPredictor, load_world_model
     from arforcing.metrics import MetricSuite
 
     train_envs = _train_envs(demo)
     wm = load_world_model(run, which="ema")
-    predictor = CheckpointPredictor(wm, sampler="ddim", steps="trailing2", checkpoint=run, clip_denoised=True)
+    predictor = CheckpointPredictor(wm, sampler="ddim", steps="trailing2", checkpoint=run, clip_denoised=True,
+                                    action_guidance=guidance)
     suite = MetricSuite(("psnr",), verbose=False)
     for env in train_envs:
         cfg = VisualEvalConfig(root=str(demo / "data"), dataset=env, mode="rollout", fps=4, horizons=horizons,
@@ -109,6 +111,7 @@ def main(argv=None) -> int:
     ap.add_argument("--init", default="", help="fork from this run (init.kind=ours)")
     ap.add_argument("--run", type=Path, help="evaluate this finished run instead of training one")
     ap.add_argument("--samples", type=int, default=12, help="observations per environment")
+    ap.add_argument("--guidance", type=float, default=1.0, help="classifier-free guidance scale on the action")
     ap.add_argument("--horizons", default="1,2,4")
     ap.add_argument("--table", type=Path, help="print OUT/levers.jsonl as a markdown table and exit")
     ap.add_argument("overrides", nargs="*")
@@ -127,12 +130,14 @@ def main(argv=None) -> int:
         train_cpu = _train(args.demo / "configs" / f"{args.config}.yaml", run, overrides)
     start = time.process_time()
     eval_dir = args.out / "eval" / args.name
-    _evaluate(args.demo, run, eval_dir, tuple(float(h) for h in args.horizons.split(",")), args.samples)
+    _evaluate(args.demo, run, eval_dir, tuple(float(h) for h in args.horizons.split(",")), args.samples,
+              args.guidance)
     from arforcing.demo.summary import EvalRun, build_summary
 
     summary = build_summary([EvalRun(args.name, 0, eval_dir)], {"train_envs": _train_envs(args.demo)}, reference=args.name,
                             n_boot=1000)
-    row = _row(args.name, overrides, summary, train_cpu, time.process_time() - start)
+    row = _row(args.name, overrides + ([f"(eval) action guidance {args.guidance:g}"] if args.guidance != 1 else []),
+               summary, train_cpu, time.process_time() - start)
     with open(args.out / "levers.jsonl", "a") as f:
         f.write(json.dumps(row) + "\n")
     print(json.dumps(row))

@@ -47,6 +47,7 @@ class CDiTConfig:
     context_noise_embed: bool = False
     x0_residual: bool = False
     action_scale: float = 1.0
+    action_dropout: float = 0.0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -84,6 +85,10 @@ class CDiT(nn.Module):
             embedding (max period 10000) barely varies over the small values of one step's motion
             (|dyaw| ~ 0.1 rad, normalised dy ~ 0.005); a larger scale spreads them over its
             frequencies. Adds no parameters; 1 = NWM's function exactly.
+        action_dropout: in training mode, each sample's action embedding is zeroed with this
+            probability (drawn from the global RNG, which checkpoints record), so the same network
+            also predicts without its action: what classifier-free guidance on the action
+            (`models.guidance.ActionGuidance`) contrasts. 0 = NWM (never dropped).
         x0_residual: the first C output channels are a residual on the last context frame:
             `out[:, :C] = last_frame + net(...)`. Adds no parameters (the state_dict is unchanged);
             with adaLN-Zero a fresh model predicts exactly the last context frame, i.e. it starts
@@ -97,11 +102,14 @@ class CDiT(nn.Module):
     def __init__(self, input_size: int = 32, context_size: int = 2, patch_size: int = 2, in_channels: int = 4,
                  hidden_size: int = 1152, depth: int = 28, num_heads: int = 16, mlp_ratio: float = 4.0,
                  learn_sigma: bool = True, context_noise_embed: bool = False, x0_residual: bool = False,
-                 action_scale: float = 1.0, generator: torch.Generator | None = None):
+                 action_scale: float = 1.0, action_dropout: float = 0.0, generator: torch.Generator | None = None):
         super().__init__()
         self.config = CDiTConfig(input_size, context_size, patch_size, in_channels, hidden_size, depth,
                                  num_heads, mlp_ratio, learn_sigma, context_noise_embed, x0_residual,
-                                 float(action_scale))
+                                 float(action_scale), float(action_dropout))
+        if not 0.0 <= action_dropout < 1.0:
+            raise ValueError(f"action_dropout must be in [0, 1), got {action_dropout}")
+        self.action_dropout = float(action_dropout)
         if not 0.0 < action_scale < float("inf"):
             raise ValueError(f"action_scale must be a finite number > 0, got {action_scale}")
         self.action_scale = float(action_scale)
@@ -205,9 +213,24 @@ class CDiT(nn.Module):
         """
         if tuple(rel_t.shape) != (y.shape[0],):
             raise ValueError(f"expected rel_t of shape ({y.shape[0]},), got {tuple(rel_t.shape)}")
+        return self.time_embedder(rel_t) + self.action_embedding(y)
+
+    def action_embedding(self, y: torch.Tensor, drop: torch.Tensor | None = None) -> torch.Tensor:
+        """`y_embedder(action_scale * y)`, `(B, D)`; rows where `drop` (B,) is True are zero, as are
+        the rows training drops with probability `action_dropout`."""
         if self.action_scale != 1.0:
             y = y * self.action_scale
-        return self.time_embedder(rel_t) + self.y_embedder(y)
+        emb = self.y_embedder(y)
+        if self.training and self.action_dropout > 0:
+            dropped = torch.rand(y.shape[0]) < self.action_dropout
+            drop = dropped if drop is None else (drop.cpu() | dropped)
+        if drop is not None:
+            emb = emb * (~drop).to(emb.device, emb.dtype)[:, None]
+        return emb
+
+    def unconditional_frame_condition(self, rel_t: torch.Tensor) -> torch.Tensor:
+        """`embed_frame_condition` with no action (its embedding zero, as action dropout trains it)."""
+        return self.time_embedder(rel_t)
 
     def embed_condition(self, t: torch.Tensor, y: torch.Tensor, rel_t: torch.Tensor) -> torch.Tensor:
         """The vector every adaLN sees: `c (B, D) = t_emb(t) + (time_emb(rel_t) + action_emb(y))`.

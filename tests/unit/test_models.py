@@ -306,3 +306,44 @@ def test_action_scale_multiplies_the_action_before_the_embedding_and_keeps_the_s
     assert model_config("CDiT-N/2").action_scale == 1.0  # NWM's function by default
     with pytest.raises(ValueError, match="action_scale"):
         CDiT_models["CDiT-N/2"](input_size=8, context_size=2, action_scale=0.0)
+
+
+def test_action_guidance_contrasts_the_prediction_with_and_without_the_action():
+    from arforcing.models.guidance import ActionGuidance
+
+    model = _random_model(input_size=8, context_size=2, x0_residual=True, learn_sigma=False)
+    inp = _inputs(model)
+    with torch.no_grad():
+        cond = model(**inp)
+        no_action = model(inp["x"], inp["t"], x_cond=inp["x_cond"],
+                          frame_condition=model.unconditional_frame_condition(inp["rel_t"]))
+        assert not torch.allclose(cond, no_action)
+        torch.testing.assert_close(ActionGuidance(model, 1.0)(**inp), cond)
+        torch.testing.assert_close(ActionGuidance(model, 0.0)(**inp), no_action)
+        guided = ActionGuidance(model, 3.0)
+        torch.testing.assert_close(guided(**inp), no_action + 3.0 * (cond - no_action))
+        # the caching hooks the rollout uses give the same result
+        cached = guided(inp["x"], inp["t"], context_tokens=guided.embed_context(inp["x_cond"]),
+                        frame_condition=guided.embed_frame_condition(inp["y"], inp["rel_t"]),
+                        last_frame=inp["x_cond"][:, -1])
+        torch.testing.assert_close(cached, guided(**inp))
+    with pytest.raises(ValueError, match="guidance scale"):
+        ActionGuidance(model, float("nan"))
+
+
+def test_action_dropout_zeroes_the_action_of_some_samples_in_training_only():
+    plain = _random_model(input_size=8, context_size=2)
+    model = CDiT_models["CDiT-N/2"](input_size=8, context_size=2, action_dropout=0.5)
+    assert model.state_dict().keys() == plain.state_dict().keys()
+    model.load_state_dict(plain.state_dict())
+    y = torch.rand(64, 3)
+    model.train()
+    torch.manual_seed(0)
+    emb = model.action_embedding(y)
+    zero = (emb == 0).all(dim=1)
+    assert 10 < int(zero.sum()) < 54
+    torch.testing.assert_close(emb[~zero], plain.action_embedding(y)[~zero])
+    model.eval()
+    assert not (model.action_embedding(y) == 0).all(dim=1).any()
+    with pytest.raises(ValueError, match="action_dropout"):
+        CDiT_models["CDiT-N/2"](input_size=8, context_size=2, action_dropout=1.0)
