@@ -76,7 +76,7 @@ def _model_dir_config(directory: Path, overrides: dict) -> Config:
     m = cfg.model
     m.input_size, m.context_size, m.in_channels = cdit.input_size, cdit.context_size, cdit.in_channels
     m.learn_sigma, m.context_noise_embed = cdit.learn_sigma, cdit.context_noise_embed
-    m.x0_residual, m.action_scale = cdit.x0_residual, cdit.action_scale
+    m.x0_residual, m.action_scale, m.action_dropout = cdit.x0_residual, cdit.action_scale, cdit.action_dropout
     for key, value in overrides.items():
         setattr(cfg.data, key, value)
     return cfg
@@ -135,8 +135,14 @@ class CheckpointPredictor:
 
     def __init__(self, wm: WorldModel, *, sampler: str = "ddim", steps: int | str | None = 10,
                  update: ContextUpdate = ContextUpdate(), checkpoint: str | Path | None = None, device="cpu",
-                 clip_denoised: bool = False):
+                 clip_denoised: bool = False, action_guidance: float = 1.0):
         self.wm, self.sampler, self.steps, self.update = wm, sampler, steps, update
+        self.action_guidance = float(action_guidance)
+        self.model = wm.model
+        if self.action_guidance != 1.0:
+            from arforcing.models.guidance import ActionGuidance
+
+            self.model = ActionGuidance(wm.model, self.action_guidance)
         self.clip_denoised = clip_denoised
         self.checkpoint = str(checkpoint) if checkpoint is not None else str(wm.weights_file.parent)
         self.device = torch.device(device)
@@ -150,7 +156,7 @@ class CheckpointPredictor:
             "tokenizer": self.wm.tokenizer.identity(), "image_size": self.image_size,
             "context_size": self.context_size, "len_traj_pred": self.len_traj_pred,
             "objective": cfg.objective.name, "parameterization": cfg.diffusion.parameterization,
-            "sampler": self.sampler, "steps": self.steps,
+            "sampler": self.sampler, "steps": self.steps, "action_guidance": self.action_guidance,
             "sampler_timesteps": sampler_timesteps(self.wm.diffusion, self.steps),
             "pixel_roundtrip": self.update.pixel_roundtrip, "context_noise_t": self.update.noise_t,
             "clip_denoised": self.clip_denoised,
@@ -169,7 +175,7 @@ class CheckpointPredictor:
     def predict_time(self, x_cond, y, rel_t, generators):
         from arforcing.rollout import predict_time
 
-        lat = predict_time(self.wm.model, self.wm.diffusion, self._encode(x_cond, generators), y.to(self.device),
+        lat = predict_time(self.model, self.wm.diffusion, self._encode(x_cond, generators), y.to(self.device),
                            rel_t.to(self.device), sampler=self.sampler, steps=self.steps, generator=generators,
                            clip_denoised=self.clip_denoised)
         return self._decode(lat)
@@ -178,7 +184,7 @@ class CheckpointPredictor:
     def rollout(self, x_cond, actions, rel_t, generators, keep: Sequence[int] | None = None):
         from arforcing.rollout import rollout
 
-        lat = rollout(self.wm.model, self.wm.diffusion, self._encode(x_cond, generators), actions.to(self.device),
+        lat = rollout(self.model, self.wm.diffusion, self._encode(x_cond, generators), actions.to(self.device),
                       float(rel_t.reshape(-1)[0]), sampler=self.sampler, steps=self.steps, generator=generators,
                       update=self.update, tokenizer=self.wm.tokenizer,
                       clip_denoised=self.clip_denoised)
