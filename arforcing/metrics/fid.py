@@ -30,6 +30,9 @@ class InceptionFeatures(torch.nn.Module):
         path = Path(weights_path)
         # torch-fidelity loads the file with weights_only=False; vet it with weights_only=True first
         # so an untrusted pickle is refused before it can run code.
+        from arforcing.utils.digest import verify_weights
+
+        verify_weights(path, unrecorded=False)  # a hub-cache download is checked against its blob digest
         state = torch.load(path, map_location="cpu", weights_only=True)
         if not isinstance(state, dict) or "Mixed_7c.branch_pool.conv.weight" not in state:
             raise ValueError(f"{path}: not torch-fidelity InceptionV3 weights ({INCEPTION_FILE})")

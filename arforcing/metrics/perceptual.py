@@ -69,6 +69,9 @@ class LPIPSMetric:
         with warnings.catch_warnings():  # lpips still uses torchvision's deprecated `pretrained=`
             warnings.simplefilter("ignore", UserWarning)
             module = lpips.LPIPS(net="alex", version="0.1", pretrained=True, pnet_rand=True, verbose=False)
+        from arforcing.utils.digest import verify_weights
+
+        verify_weights(path, unrecorded=False)  # a hub-cache download is checked against its blob digest
         state = torch.load(Path(path), map_location="cpu", weights_only=True)
         load_alexnet_trunk(module.net, state, source=str(path))
         return cls(module, device)

@@ -282,6 +282,8 @@ def published_state(path: str | Path, kind: str) -> tuple[dict[str, torch.Tensor
     Context length, prediction length and encoding size are read from the tensors' shapes; the
     rest is the published architecture."""
     path = Path(path)
+    if path.is_file():
+        verify_weights(path, unrecorded=False)  # a hub-cache download is checked against its blob digest
     if kind == "gnm":
         state = read_pickled_module(path)
         k = _shape(state, "obs_mobilenet.0.0.weight", path)[1] // 3 - 1
