@@ -19,6 +19,16 @@ from arforcing.data.format import (
 )
 from arforcing.data.registry import get_dataset
 
+# NWM's planning evaluation (planning_eval.py) builds its TrajectoryEvalDataset from
+# `<split folder>/rollout_traj_names.txt` instead of `traj_names.txt`: a subset of the test split
+# holding every trajectory of the rollout and navigation_eval indices.
+NWM_ROLLOUT_NAMES = "rollout_traj_names.txt"
+
+
+def rollout_names_file(paths: DatasetPaths) -> Path:
+    """`<splits>/<dataset>/test/rollout_traj_names.txt` (same format as traj_names.txt)."""
+    return paths.split_file("test").with_name(NWM_ROLLOUT_NAMES)
+
 
 def _stderr(msg: str) -> None:
     print(msg, file=sys.stderr)
@@ -90,17 +100,19 @@ def split_dataset(
     overwrite: bool = False,
     log: Callable[[str], None] = _stderr,
 ) -> tuple[list[str], list[str], list[Path]]:
-    """Write `<splits>/<dataset>/{train,test}/traj_names.txt` for the trajectories under ROOT/<dataset>.
+    """Write `<splits>/<dataset>/{train,test}/traj_names.txt` for the trajectories under ROOT/<dataset>,
+    and `test/rollout_traj_names.txt` (the whole test split), which NWM's planning script opens.
 
     Every trajectory is validated first (poses and frame files; `data check` also decodes the
     JPEGs). An invalid one is an error listing all of them, unless `skip_bad`, which leaves them
     out of both splits and logs how many were skipped. Existing split files are only replaced with
     `overwrite=True`; eval indices of the old test split are then renamed `<kind>.pkl.old-split`
-    (they index trajectories the new test split may not hold). Returns (train, test, written files).
+    (they index trajectories the new test split may not hold). Returns (train, test, written files:
+    train, test and rollout names).
     """
     spec = get_dataset(dataset, root=root)  # unknown name -> error listing the known ones
     paths = DatasetPaths(root, dataset if (Path(root) / dataset).is_dir() else spec.name, splits)
-    targets = [paths.split_file("train"), paths.split_file("test")]
+    targets = [paths.split_file("train"), paths.split_file("test"), rollout_names_file(paths)]
     existing = [str(t) for t in targets if t.exists()]
     if existing and not overwrite:
         raise FileExistsError(f"split files already exist: {', '.join(existing)} (pass --force to replace them)")
@@ -128,4 +140,5 @@ def split_dataset(
             "build new ones for the new test split")
     write_split(targets[0], train)
     write_split(targets[1], test)
+    write_split(targets[2], test)
     return train, test, targets

@@ -5,7 +5,9 @@ For every environment `E` of the run, under ROOT::
     E/<traj>/0.jpg ... (T-1).jpg, traj_data.pkl         frames (4:3, height `size`) and poses
     data_splits/E/train/traj_names.txt                   (empty for a held-out environment)
     data_splits/E/test/traj_names.txt
+    data_splits/E/test/rollout_traj_names.txt            test trajectories of the rollout/navigation indices
     data_splits/E/test/{time,rollout,navigation_eval}.pkl
+    config/{data_config,eval_config,data_hyperparams_plan}.yaml   NWM's configs for every E of ROOT
     datasets.yaml                                        E registered with its spacing
     world/manifest.json, world/E/layout_<k>.npy          how it was made, and the exact maps
 
@@ -17,6 +19,11 @@ from `min_goal = max(-64, -curr_time)` to `max_goal = min(64, T - 1 - curr_time)
 - navigation_eval: `min_goal = max_goal = nav_horizon`: the goal is the frame `nav_horizon`
   steps ahead (planning from the current frame to that goal image).
 A held-out environment has an empty train split: it is never trained on (zero-shot evaluation).
+
+NWM's scripts (train.py, isolated_nwm_infer.py, planning_eval.py) open the world unmodified when
+run with ROOT as the working directory: they read `config/*.yaml` and
+`data_splits/<E>/test/<kind>.pkl` relative to it. `write_nwm_configs` writes those configs with
+the world's spacings, horizons and CEM priors (see docs/world.md).
 
 Safety: every argument is checked, and the estimated disk and memory use compared with what is
 free, before anything is written. The datasets are generated into a hidden staging directory
@@ -42,11 +49,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import yaml
 from tqdm import tqdm
 
 from arforcing.data.format import DatasetPaths, write_eval_index, write_split, write_trajectory
-from arforcing.data.registry import DatasetSpec, load_registered, register_dataset
-from arforcing.utils.io import atomic_path, atomic_write_json
+from arforcing.data.registry import ACTION_MAX, ACTION_MIN, DatasetSpec, load_registered, register_dataset
+from arforcing.data.split import rollout_names_file
+from arforcing.utils.io import atomic_path, atomic_write_json, atomic_write_text
 from arforcing.world.drive import Driver, RoutePlanner
 from arforcing.world.presets import Preset, get_env, get_preset
 from arforcing.world.render import Camera
@@ -209,6 +218,11 @@ def _check_targets(cfg: GenerateConfig, root: Path) -> None:
     if root.exists() and not root.is_dir():
         raise FileExistsError(f"--out {root}: is a file, not a directory")
     registered = load_registered(root) if root.is_dir() else {}
+    for name in NWM_CONFIGS:
+        path = root / NWM_CONFIG_DIR / name
+        if path.exists() and not _ours(path):
+            raise FileExistsError(f"{path}: exists and was not written by `arforcing world generate`; it would be "
+                                  "overwritten (NWM reads it from the working directory). Move it or use another --out")
     for name in cfg.resolved.envs:
         paths = DatasetPaths(root, name)
         for d in (paths.data_dir, paths.splits_dir, root / "world" / name):
@@ -237,6 +251,76 @@ def _install(staging: Path, root: Path, names: tuple[str, ...]) -> None:
             os.replace(src, dst)
 
 
+# ------------------------------------------------------------------------- NWM's configs
+# NWM's scripts open these relative to their working directory: datasets.py and misc.py read
+# config/data_config.yaml (`[dataset]["metric_waypoint_spacing"]`, `["action_stats"]`);
+# train.py, isolated_nwm_infer.py and planning_eval.py read config/eval_config.yaml as the
+# defaults their --config/--exp file updates (`eval_datasets`, `datasets`, horizons);
+# planning_eval.py reads config/data_hyperparams_plan.yaml (`[dataset]["mu"]`, `["var_scale"]`).
+NWM_CONFIG_DIR = "config"
+NWM_CONFIGS = ("data_config.yaml", "eval_config.yaml", "data_hyperparams_plan.yaml")
+_NWM_HEADER = "# Written by `arforcing world generate` for NWM's scripts; run them with this folder as the working directory.\n"
+
+
+def _ours(path: Path) -> bool:
+    try:
+        with open(path, encoding="utf-8") as f:
+            return f.readline() == _NWM_HEADER
+    except (OSError, UnicodeDecodeError):
+        return False
+
+
+def nwm_configs(manifest: dict, *, eval_stride: int) -> dict[str, dict]:
+    """NWM's three config files (as plain dicts) for every environment of a world manifest.
+
+    The horizons are the world's: NWM's EvalDataset loads `eval_len_traj_pred` future frames of
+    every time/rollout entry (the world guarantees `eval_horizon`), and planning_eval.py rolls
+    out `trajectory_eval_len_traj_pred` steps to goals `trajectory_eval_distance` ahead (the
+    world's `nav_horizon`). Paths are relative to ROOT, the working directory NWM must run in.
+    """
+    from arforcing.planning.parameterization import plan_prior  # torch: imported only here
+
+    envs = manifest["envs"]
+    context, horizon, nav = int(manifest["context_size"]), int(manifest["eval_horizon"]), int(manifest["nav_horizon"])
+    data_config: dict = {"action_stats": {"min": [float(v) for v in ACTION_MIN], "max": [float(v) for v in ACTION_MAX]}}
+    plan: dict = {}
+    eval_datasets, train_datasets = {}, {}
+    for name in sorted(envs):
+        entry = envs[name]
+        spacing = float(entry["metric_waypoint_spacing"])
+        data_config[name] = {"metric_waypoint_spacing": spacing}
+        prior = plan_prior(name, DatasetSpec(name, spacing))
+        plan[name] = {"mu": [float(v) for v in prior.mean], "var_scale": [float(v) for v in prior.std]}
+        test = f"data_splits/{name}/test/"
+        eval_datasets[name] = {"data_folder": name, "test": test, "goals_per_obs": 4}
+        if entry.get("role") != "heldout":  # never trained on
+            train_datasets[name] = {"data_folder": name, "train": f"data_splits/{name}/train/", "test": test,
+                                    "goals_per_obs": 4}
+    eval_config = {
+        "trajectory_eval_distance": {"min_dist_cat": nav, "max_dist_cat": nav},
+        "trajectory_eval_len_traj_pred": nav,
+        "trajectory_eval_context_size": context,
+        "traj_stride": int(eval_stride),
+        "eval_distance": {"eval_min_dist_cat": NWM_MIN_GOAL, "eval_max_dist_cat": NWM_MAX_GOAL},
+        "eval_len_traj_pred": horizon,
+        "eval_context_size": context,
+        "normalize": True,  # actions in spacing units, min-max normalised (NWM's setting)
+        "eval_datasets": eval_datasets,
+        "datasets": train_datasets,
+    }
+    return {"data_config.yaml": data_config, "eval_config.yaml": eval_config, "data_hyperparams_plan.yaml": plan}
+
+
+def write_nwm_configs(root: Path, manifest: dict, *, eval_stride: int) -> list[Path]:
+    """Write ROOT/config/{data_config,eval_config,data_hyperparams_plan}.yaml (atomic, deterministic)."""
+    out = []
+    for name, content in nwm_configs(manifest, eval_stride=eval_stride).items():
+        path = root / NWM_CONFIG_DIR / name
+        atomic_write_text(path, _NWM_HEADER + yaml.safe_dump(content, sort_keys=False, default_flow_style=None))
+        out.append(path)
+    return out
+
+
 def _save_layout(path: Path, grid: np.ndarray) -> None:
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
@@ -261,6 +345,7 @@ def generate(cfg: GenerateConfig) -> dict:
                                          description=f"embedded world: {get_env(name).description}"),
                              root=root, overwrite=cfg.overwrite)
         atomic_write_json(root / "world" / "manifest.json", merged)
+        write_nwm_configs(root, merged, eval_stride=cfg.resolved.eval_stride)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         if created and not any(root.iterdir()):
@@ -322,6 +407,8 @@ def _generate_into(root: Path, cfg: GenerateConfig) -> tuple[dict, int, float]:
         }
         for kind, entries in index.items():
             write_eval_index(paths.eval_index("test", kind), entries)
+        indexed = {e[0] for kind in ("rollout", "navigation_eval") for e in index[kind]}
+        write_split(rollout_names_file(paths), [n for n in test if n in indexed])  # NWM's planning list
         step = np.concatenate(steps)
         manifest["envs"][name] = {
             "role": "heldout" if env.heldout else "train",

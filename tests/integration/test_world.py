@@ -342,3 +342,120 @@ def test_world_show_writes_a_png(smoke_root, tmp_path):
     with Image.open(out) as im:
         assert im.format == "PNG" and im.size[0] > 600 and im.size[1] > 300
     assert main(["world", "show", str(smoke_root), "--dataset", "world_office", "--traj", "99"]) == 2
+
+
+# Every file of NWM's layout that NWM's scripts open (facebookresearch/nwm), relative to the
+# working directory those scripts must run in (ROOT), and where NWM opens it:
+NWM_FILES = (
+    # datasets.py BaseDataset.__init__: open(os.path.join(data_split_folder, traj_names)).read().split("\n");
+    # train.py passes data_config["train"] / ["test"] with the default traj_names="traj_names.txt",
+    # isolated_nwm_infer.py get_dataset_eval passes eval_datasets[d]["test"] and traj_names='traj_names.txt'
+    "data_splits/{env}/train/traj_names.txt",
+    "data_splits/{env}/test/traj_names.txt",
+    # planning_eval.py get_dataset_eval: TrajectoryEvalDataset(..., traj_names="rollout_traj_names.txt")
+    "data_splits/{env}/test/rollout_traj_names.txt",
+    # isolated_nwm_infer.py get_dataset_eval: predefined_index=f"data_splits/{dataset_name}/test/{eval_type}.pkl",
+    # eval_type 'time' or 'rollout'; datasets.py BaseDataset._load_index: pickle.load(f) -> index_to_data
+    "data_splits/{env}/test/time.pkl",
+    "data_splits/{env}/test/rollout.pkl",
+    # planning_eval.py get_dataset_eval: predefined_index=f"data_splits/{dataset_name}/test/navigation_eval.pkl"
+    "data_splits/{env}/test/navigation_eval.pkl",
+    # misc.py (at import) and datasets.py BaseDataset.__init__: open("config/data_config.yaml")
+    "config/data_config.yaml",
+    # train.py, isolated_nwm_infer.py main, planning_eval.py WM_Planning_Evaluator: open("config/eval_config.yaml")
+    # as the defaults the --config/--exp file updates
+    "config/eval_config.yaml",
+    # planning_eval.py (at import): open("config/data_hyperparams_plan.yaml"); data_hyperparams[dataset]["mu"]
+    "config/data_hyperparams_plan.yaml",
+)
+# Not opened, only written: datasets.py _load_index without a predefined index writes
+# <data_split_folder>/dataset_dist_<min>_to_<max>_n<context>_len_traj_pred_<len>.pkl.
+
+
+def _nwm_lines(path):
+    """traj_names as NWM reads them: split on newlines, one empty string removed."""
+    with open(path) as f:
+        names = f.read().split("\n")
+    if "" in names:
+        names.remove("")
+    return names
+
+
+def _plain_pickle(path):
+    """pickle.load as NWM does, refusing any class: only built-in containers and scalars load."""
+    import pickle
+
+    class Plain(pickle.Unpickler):
+        def find_class(self, module, name):
+            raise AssertionError(f"{path}: pickles {module}.{name}; NWM needs a plain list")
+
+    with open(path, "rb") as f:
+        return Plain(f).load()
+
+
+def test_smoke_writes_every_file_nwm_opens_in_its_format(smoke_root):
+    import yaml
+
+    from arforcing.data.format import read_split
+    from arforcing.world.presets import PRESETS
+
+    p = PRESETS["smoke"]
+    for env in p.envs:
+        for rel in NWM_FILES:
+            assert (smoke_root / rel.format(env=env)).is_file(), rel.format(env=env)
+    data_config = yaml.safe_load((smoke_root / "config/data_config.yaml").read_text())
+    eval_config = yaml.safe_load((smoke_root / "config/eval_config.yaml").read_text())
+    plan = yaml.safe_load((smoke_root / "config/data_hyperparams_plan.yaml").read_text())
+    assert data_config["action_stats"] == {"min": [-2.5, -4], "max": [5, 4]}
+    for env in p.envs:
+        assert data_config[env]["metric_waypoint_spacing"] == get_env(env).spacing
+        assert len(plan[env]["mu"]) == len(plan[env]["var_scale"]) == 3
+        ev = eval_config["eval_datasets"][env]
+        assert ev["test"] == f"data_splits/{env}/test/" and (smoke_root / ev["data_folder"]).is_dir()
+        assert (env in eval_config["datasets"]) == (not get_env(env).heldout)  # never trained on
+        split = smoke_root / "data_splits" / env
+        train, test = _nwm_lines(split / "train/traj_names.txt"), _nwm_lines(split / "test/traj_names.txt")
+        assert train == read_split(split / "train/traj_names.txt") and test == read_split(split / "test/traj_names.txt")
+        rollout_names = _nwm_lines(split / "test/rollout_traj_names.txt")
+        assert rollout_names and set(rollout_names) <= set(test)
+        for kind, horizon_key in (("time", "eval_len_traj_pred"), ("rollout", "eval_len_traj_pred"),
+                                  ("navigation_eval", "trajectory_eval_len_traj_pred")):
+            index = _plain_pickle(split / f"test/{kind}.pkl")
+            assert type(index) is list and index
+            horizon = eval_config[horizon_key]
+            for entry in index:
+                assert type(entry) is tuple and [type(v) for v in entry] == [str, int, int, int]
+                name, curr, lo, hi = entry
+                assert name in set(test)
+                # NWM's datasets raise unless curr_time + len_traj_pred <= T - 1 (yaw of shape (len + 1,))
+                assert curr >= eval_config["eval_context_size"] - 1 and curr + horizon <= p.frames - 1
+                if kind == "navigation_eval":
+                    d = eval_config["trajectory_eval_distance"]
+                    assert d["min_dist_cat"] <= lo == hi <= d["max_dist_cat"] and name in set(rollout_names)
+                elif kind == "rollout":
+                    assert name in set(rollout_names)
+
+
+def test_data_split_writes_nwm_rollout_names(tmp_path):
+    from arforcing.data.format import write_trajectory
+    from arforcing.data.split import split_dataset
+
+    for i in range(4):
+        pos = np.stack([np.arange(6) * 0.25, np.zeros(6)], -1)
+        write_trajectory(tmp_path / "recon" / f"t{i}", [np.zeros((6, 8, 3), np.uint8)] * 6, pos, np.zeros(6))
+    train, test, files = split_dataset(tmp_path, "recon", 0.5, seed=0)
+    split = tmp_path / "data_splits/recon"
+    assert [f.relative_to(split).as_posix() for f in files] == \
+        ["train/traj_names.txt", "test/traj_names.txt", "test/rollout_traj_names.txt"]
+    assert _nwm_lines(split / "train/traj_names.txt") == train
+    assert _nwm_lines(split / "test/rollout_traj_names.txt") == _nwm_lines(split / "test/traj_names.txt") == test
+
+
+def test_generate_refuses_to_overwrite_a_foreign_nwm_config(tmp_path):
+    from arforcing.world.generate import GenerateConfig, generate
+
+    (tmp_path / "config").mkdir()
+    (tmp_path / "config" / "eval_config.yaml").write_text("results_dir: logs\n")
+    with pytest.raises(FileExistsError, match="eval_config.yaml"):
+        generate(GenerateConfig(out=tmp_path, preset="smoke", progress=False))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["config"]
