@@ -23,7 +23,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--out", required=True, help="run directory (created; resumed if it holds a checkpoint)")
     t.add_argument("overrides", nargs="*", metavar="section.field=value",
                    help="config overrides, e.g. train.max_steps=100 data.root=/tmp/w")
-    t.set_defaults(func=run_train)
+    t.set_defaults(func=run_train, overrides_anywhere=True)  # arforcing.cli joins overrides given after options
     i = sub.add_parser("import", help="load a published GNM (gnm_large.pth) or NoMaD (nomad.pth) checkpoint strictly",
                        description="GNM pickles are read without running their code (restricted unpickler); "
                                    "NoMaD state dicts with torch.load(weights_only=True). Writes a policy directory.")

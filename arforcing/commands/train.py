@@ -34,8 +34,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="latest (default): resume from checkpoints/latest and stop if it is damaged; "
                         "previous-valid: fall back to the newest intact checkpoint")
     p.add_argument("overrides", nargs="*", metavar="section.field=value",
-                   help="config overrides, e.g. train.max_steps=100 objective.len_traj_pred=8")
-    p.set_defaults(func=run)
+                   help="config overrides, e.g. train.max_steps=100 objective.len_traj_pred=8 (before, between or "
+                        "after the options)")
+    p.set_defaults(func=run, overrides_anywhere=True)  # arforcing.cli joins overrides given after options
 
 
 def run(args: argparse.Namespace) -> int:

@@ -73,3 +73,17 @@ def test_a_planning_horizon_longer_than_every_trajectory_is_an_error(tmp_path, c
     err = capsys.readouterr().err
     assert code == 2 and "--horizons 40" in err and "160 frames" in err and "choose a horizon" in err, err
     assert not list((tmp_path / "plan").glob("*.json")) if (tmp_path / "plan").exists() else True
+
+
+def test_overrides_may_come_before_the_options(tmp_path, capsys):
+    from test_trainer import SMOKE
+
+    from arforcing.cli import build_parser
+
+    out = tmp_path / "run"
+    assert main(["train", "--config", str(SMOKE), "log.progress=false", "--out", str(out), "train.seeed=1"]) == 2
+    assert "unknown field train.seeed" in capsys.readouterr().err  # the override was read, not refused by argparse
+    args, extra = build_parser().parse_known_args(["train", "--config", "c.yaml", "a.b=1", "--out", "o", "c.d=2"])
+    assert args.overrides == ["a.b=1"] and extra == ["c.d=2"]  # argparse alone stops at --out; main joins them
+    with pytest.raises(SystemExit):
+        main(["train", "--config", str(SMOKE), "--out", str(out), "--no-such-flag"])
