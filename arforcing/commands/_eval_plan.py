@@ -176,6 +176,12 @@ def setup_from_args(args: argparse.Namespace) -> tuple[CEMConfig, PlanPrior | No
     from arforcing.models.hub import model_dir
 
     args.checkpoint = str(model_dir(args.checkpoint))  # a hub id `user/repo`: its cached snapshot
+    from arforcing.training.memory import check_sampling_memory
+
+    rows = max(1, getattr(args, "batch_size", 1) or 1) * cem.candidates * cem.repeats
+    rows = min(rows, cem.max_batch or rows)
+    check_sampling_memory(args.checkpoint, rows, 8, args.device, "--candidates, --repeats or --batch-size, or "
+                          "split the batch with --max-batch")  # one 8-frame decision per row
     model = planning_model(args.checkpoint, which=args.which, device=args.device, sampler=args.sampler, steps=steps,
                            update=context_update_of(args), tokenizer=args.tokenizer,
                            tokenizer_path=args.tokenizer_path, image_size=args.image_size,

@@ -145,6 +145,10 @@ def run_visual(args: argparse.Namespace) -> int:
     from arforcing.models.hub import model_dir
 
     args.checkpoint = str(model_dir(args.checkpoint))  # a hub id `user/repo`: its cached snapshot
+    from arforcing.training.memory import check_sampling_memory
+
+    predicted = int(max(args.horizons) * (args.fps or 4)) if args.mode == "rollout" else 1
+    check_sampling_memory(args.checkpoint, args.batch_size, predicted, args.device, "--batch-size")
     wm = load_world_model(args.checkpoint, which=args.which, device=args.device, tokenizer=args.tokenizer,
                           tokenizer_path=args.tokenizer_path, image_size=args.image_size)
     if args.compile:

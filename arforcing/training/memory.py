@@ -1,4 +1,4 @@
-"""A memory estimate of a training run, made before anything is built or written.
+"""Memory estimates of a training run and of an evaluation's sampling, made before anything is built or written.
 
 `check_training_memory(cfg)` refuses a config whose estimate exceeds the memory available, naming
 the fields that make it up, instead of a run that grows until the kernel kills it with no message.
@@ -13,6 +13,10 @@ what cannot fit:
 - activations kept for the backward pass: batch x targets backpropagated at once (all of
   data.goals_per_obs for parallel supervision, one step for a rollout schedule) x (context + 1)
   frames x tokens per frame x hidden width x depth, at least 4 values each.
+
+`check_sampling_memory` does the same for an evaluation's rollouts at once (`eval plan` /
+`closed-loop`: batch x candidates x repeats rows, or --max-batch; `eval visual`: --batch-size):
+the latents of each row and one transformer block's activations.
 
 On CUDA the memory available is the device's free memory, elsewhere MemAvailable of /proc/meminfo
 (no estimate where neither can be read).
@@ -116,4 +120,41 @@ def check_training_memory(cfg: Config, available: tuple[int, str] | None = None)
         "(the estimate is a lower bound; docs/reliability.md, Resources)")
 
 
-__all__ = ["MemoryEstimate", "available_memory", "check_training_memory", "estimate_training_memory"]
+
+
+def estimate_sampling_memory(checkpoint, rows: int, frames_per_row: int) -> MemoryEstimate | None:
+    """A lower bound of the memory of sampling `rows` rollouts at once from `checkpoint` (a run or
+    model directory), each holding its context plus `frames_per_row` latents: the latents, and one
+    transformer block's activations (no gradients are kept). None when the architecture is unknown."""
+    from arforcing.assemble import open_weights
+    from arforcing.models.checkpoint import read_model_config
+
+    source = open_weights(checkpoint)
+    if not (source.directory / "config.json").is_file():
+        return None  # a checkpoint written before config.json: the check is skipped
+    c, _ = read_model_config(source.directory)
+    tokens = (c.input_size // c.patch_size) ** 2
+    latent = c.in_channels * c.input_size**2
+    return MemoryEstimate({
+        "latents (rows x (context + predicted) frames)": rows * (c.context_size + frames_per_row) * latent * BYTES,
+        "activations of one block (rows x (context + 1) frames)":
+            rows * (c.context_size + 1) * tokens * c.hidden_size * SAVED_PER_TOKEN * BYTES,
+    })
+
+
+def check_sampling_memory(checkpoint, rows: int, frames_per_row: int, device: str, fields: str,
+                          available: tuple[int, str] | None = None) -> MemoryEstimate | None:
+    """Refuse (ValueError naming the options in `fields`) sampling that cannot fit the memory available."""
+    estimate = estimate_sampling_memory(checkpoint, rows, frames_per_row)
+    available = available if available is not None else available_memory(device)
+    if estimate is None or available is None or estimate.total <= available[0]:
+        return estimate
+    lines = "\n".join(f"  {what}: {_gib(n)}" for what, n in estimate.parts.items())
+    raise ValueError(
+        f"{rows} rollouts at once need at least {_gib(estimate.total)} of memory, more than the {_gib(available[0])} "
+        f"available ({available[1]}):\n{lines}\nlower {fields} (the estimate is a lower bound; docs/reliability.md, "
+        "Resources)")
+
+
+__all__ = ["MemoryEstimate", "available_memory", "check_sampling_memory", "check_training_memory",
+           "estimate_sampling_memory", "estimate_training_memory"]

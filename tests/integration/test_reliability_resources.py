@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 
+from test_reliability_weights import tiny  # noqa: F401  (the module-scoped tiny run)
 from test_trainer import SMOKE  # noqa: E402
 
 from arforcing.cli import main
@@ -39,3 +40,31 @@ def test_the_train_command_refuses_before_writing_anything(tmp_path, capsys, mon
 def test_goals_per_obs_has_a_documented_cap(tmp_path, capsys):
     assert main(["train", "--config", str(SMOKE), "--out", str(tmp_path / "r"), "data.goals_per_obs=1000000"]) == 2
     assert "data.goals_per_obs = 1000000: at most 4096" in capsys.readouterr().err
+
+
+def test_planning_beyond_the_memory_available_is_refused_naming_the_flags(tmp_path, capsys, monkeypatch, tiny):  # noqa: F811
+    import arforcing.training.memory as memory
+
+    root, run = tiny
+    monkeypatch.setattr(memory, "available_memory", lambda device: (2**20, "MemAvailable"))
+    code = main(["eval", "plan", "--checkpoint", str(run), "--data", str(root), "--dataset", "recon", "--split", "train",
+                 "--index", "generate", "--cost", "latent", "--candidates", "1000", "--repeats", "3", "--horizons", "2",
+                 "--out", str(tmp_path / "plan"), "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 2 and "3000 rollouts at once need at least" in err and "--max-batch" in err, err
+    code = main(["eval", "visual", "--checkpoint", str(run), "--data", str(root), "--dataset", "recon",
+                 "--batch-size", "100000", "--out", str(tmp_path / "eval")])
+    err = capsys.readouterr().err
+    assert code == 2 and "100000 rollouts at once" in err and "--batch-size" in err and "Traceback" not in err, err
+
+
+def test_sampling_estimates_of_a_tiny_run_fit(tiny):  # noqa: F811
+    _, run = tiny
+    est = memory_estimate(run)
+    assert 0 < est.total < 2**27
+
+
+def memory_estimate(run):
+    from arforcing.training.memory import estimate_sampling_memory
+
+    return estimate_sampling_memory(run, rows=360, frames_per_row=8)
