@@ -88,7 +88,8 @@ def evaluate_run(p: DemoProfile, run_dir: Path, eval_dir: Path, root: Path, targ
                 baselines=("copy_last", "mean_frame"), mean_frame_from=t.mean_frame_from, sampler=e.sampler,
                 steps=chain(e.steps), seed=seed, batch_size=e.batch_size, index=_visual_index(t, p),
                 max_samples=e.samples, n_boot=e.n_boot, video_samples=e.video_samples,
-                world_metrics=world_metrics if mode == "rollout" and world_metrics else None)
+                world_metrics=world_metrics if mode == "rollout" and world_metrics else None,
+                action_response_max_s=e.action_response_max_s)
             out = run_visual_eval(predictor, cfg, eval_dir, suite=suite, progress=progress,
                                   command=f"{command} (visual {t.dataset} {mode})")
             files.append(f"visual_{t.dataset}_{out['mode_name']}.json")

@@ -344,6 +344,14 @@ class Demo:
                          "one NWM checkpoint: the CIs over seeds cover the fine-tuning's variation, not the base's")
         if p.eval.plan_arms:
             notes.append(f"planning and closed loop for {', '.join(p.eval.plan_arms)} only")
+        manifest = self.root / "world" / "manifest.json"
+        needed = int(round(max(p.eval.horizons_s) * 4))
+        guaranteed = json.loads(manifest.read_text())["eval_horizon"] if manifest.is_file() else needed
+        if guaranteed < needed:
+            notes.append(f"the world's eval index guarantees {guaranteed} future "
+                         f"frames, fewer than the {needed} the {max(p.eval.horizons_s):g} s horizon needs: the visual "
+                         "evaluation uses a generated index instead (every 16th frame of each test trajectory with "
+                         "that many future frames)")
         return notes
 
     def _arms_block(self, trained: dict) -> dict:

@@ -155,6 +155,8 @@ class EvalSpec:
     # CPU-sized GNM and NoMaD (0: no policy rows) and the NoMaD proposal counts ranked by the world model
     policy_steps: int = 0
     policy_proposals: tuple[int, ...] = (16, 32)
+    # counterfactual-action rollouts (mirrored, zero motion) up to this horizon, s (0 = every horizon)
+    action_response_max_s: float = 8.0
     eval_fork_point: bool = False  # also evaluate the pretrained checkpoint the arms start from
     heldout: bool = True  # also evaluate on the held-out environment(s)
 
