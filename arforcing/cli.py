@@ -5,8 +5,9 @@ subcommand (e.g. `data`, `world`, `train`) whose parser sets `func` to a callabl
 parsed arguments and returning an exit code. New subcommands appear by adding a module there.
 
 Exit codes: 0 success; 1 a run-time failure (non-finite loss, disk full, out of memory, an I/O
-error, a weight file damaged after it was written), reported as one message; 2 a usage or input error (bad arguments, a missing or malformed
-file, a refused run directory), reported as one message naming the file, field or value. Any other
+error, a weight file damaged after it was written), reported as one message; 2 a usage or input
+error (bad arguments, a missing or malformed file, a refused run directory), reported as one
+message naming the file, field or value. Any other
 exception is a bug and shows its traceback. `arforcing --debug COMMAND ...` shows the traceback of
 every error.
 """
