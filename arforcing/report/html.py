@@ -1,7 +1,8 @@
 """The evaluation report: one self-contained HTML page for one or several runs.
 
-Everything is inlined (CSS in a <style> element, plots as PNG and videos as GIF data URIs); the
-page loads nothing from the network and runs no script. Sections, in order: runs, visual results
+Everything is inlined (CSS in a <style> element, plots as PNG data URIs, each rollout as one frame
+strip, PNG or JPEG, see video.py); the page loads nothing from the network. Its only script is
+the inline slider that steps every rollout of an example together. Sections, in order: runs, visual results
 per dataset and mode (plots with CIs, tables with the paper's numbers and the baselines, paired
 comparisons, drift and training-length split, side-by-side videos), planning results when a run
 has planning JSON, and the commands and configs that produced every number.
@@ -25,7 +26,7 @@ from arforcing.report.plots import Series, metric_plot
 from arforcing.report.summary_section import summary_section
 from arforcing.report.training_images import training_images_section
 from arforcing.report.validation import validation_section
-from arforcing.report.video import side_by_side_gif
+from arforcing.report.video import display_size, frame_strip
 
 CSS = """
 body{font-family:system-ui,sans-serif;margin:1.5em auto;max-width:1200px;color:#222;padding:0 1em}
@@ -38,6 +39,11 @@ tr.paper td{color:#7a4b00;background:#fff8e8}td.absent,p.absent{color:#b00}
 .plots{display:flex;flex-wrap:wrap;gap:1em}.plots figure{margin:0}
 figcaption{font-size:.8em;color:#555}pre{background:#f6f6f6;padding:.6em;overflow-x:auto;font-size:.8em}
 .note{color:#555;font-size:.85em}
+.rollout-video{margin:.6em 0 1.4em}.rollout-video .tiles{display:flex;flex-wrap:wrap;gap:.5em;margin-top:.4em}
+.tile{font-size:.75em;color:#555}.frame{overflow:hidden;background:#111}
+.frame img,.context-strip{image-rendering:pixelated;display:block;transform-origin:0 0;max-width:none}
+.scrub{display:flex;align-items:center;gap:.6em;margin:.4em 0}.scrub input{width:min(480px,60vw)}
+.scrub output{font-variant-numeric:tabular-nums;min-width:10em}
 """
 
 
@@ -165,32 +171,89 @@ def _drift_block(key: str, runs: Sequence[tuple[RunData, dict]]) -> str:
             f'<th>inside</th><th>beyond</th><th>beyond − inside</th></tr>{"".join(rows)}</table>')
 
 
+# counterfactual rollouts an example file may hold beside `model` (arforcing/evaluation/visual.py)
+COUNTERFACTUALS = (("model_mirrored", "mirrored actions"), ("model_zero", "no motion"))
+
+# Steps every rollout figure's slider through its strips; a strip holds frame k at tile
+# (k // cols, k % cols), shown through a one-tile window (see arforcing/report/video.py).
+SLIDER_JS = """(function(){function setup(f){var s=f.querySelector('input.rollout-slider'),o=f.querySelector('output'),
+b=f.querySelector('button.play'),L=JSON.parse(f.getAttribute('data-labels')),t=null;
+function show(){var k=+s.value;f.querySelectorAll('img.strip').forEach(function(i){var c=+i.getAttribute('data-cols'),
+w=+i.getAttribute('data-w'),h=+i.getAttribute('data-h');i.style.transform='translate('+(-(k%c)*w)+'px,'+(-Math.floor(k/c)*h)+'px)';});
+o.textContent=L[k]+' (step '+(k+1)+' of '+L.length+')';}
+s.addEventListener('input',show);b.addEventListener('click',function(){if(t){clearInterval(t);t=null;b.textContent='play';return;}
+b.textContent='pause';t=setInterval(function(){s.value=(+s.value+1)%L.length;show();},500);});show();}
+document.querySelectorAll('figure.rollout-video').forEach(setup);})();"""
+
+
+def _strip_tile(label: str, frames: np.ndarray, display_hw: tuple[int, int]) -> str:
+    strip = frame_strip(frames, display_hw=display_hw)
+    (h, w), rows = display_hw, -(-strip.n // strip.cols)
+    return (f'<div class="tile"><div class="frame" style="width:{w}px;height:{h}px">'
+            f'<img class="strip" alt="{esc(label)}" data-cols="{strip.cols}" data-w="{w}" data-h="{h}" '
+            f'width="{strip.cols * w}" height="{rows * h}" src="{data_uri(strip.data, strip.mime)}"></div>'
+            f'<div class="tile-label">{esc(label)}</div></div>')
+
+
+def rollout_figure(uid: str, gt: np.ndarray, rows: Sequence[tuple[str, np.ndarray]], *,
+                   context: np.ndarray | None = None, labels: Sequence[str] | None = None) -> str:
+    """One example: the context, then ground truth and every row at the step a slider picks.
+
+    Every row has the ground truth's number of frames; each is one frame strip (video.py).
+    """
+    gt = np.asarray(gt)
+    n = len(gt)
+    if any(len(f) != n for _, f in rows):
+        raise ValueError(f"{uid}: every rollout needs {n} frames like the ground truth, got "
+                         f"{[len(f) for _, f in rows]}")
+    display_hw = display_size(*gt.shape[1:3])
+    h, w = display_hw
+    step_labels = [str(labels[k]) if labels is not None and k < len(labels) else f"step {k + 1}" for k in range(n)]
+    ctx = ""
+    if context is not None and len(context):
+        strip = frame_strip(context, display_hw=display_hw, max_cols=len(context))
+        ctx = (f'<div class="tile"><img class="context-strip" alt="context frames" width="{len(context) * w}" '
+               f'height="{h}" src="{data_uri(strip.data, strip.mime)}"><div class="tile-label">context '
+               f'({len(context)} frames)</div></div>')
+    tiles = "".join(_strip_tile(label, frames, display_hw) for label, frames in (("ground truth", gt), *rows))
+    return (f'<figure class="rollout-video" data-labels="{esc(json.dumps(step_labels))}">{ctx}'
+            f'<div class="tiles">{tiles}</div><div class="scrub">'
+            f'<input type="range" class="rollout-slider" min="0" max="{n - 1}" value="0" step="1" '
+            f'aria-label="rollout step of {esc(uid)}"><output>{esc(step_labels[0])} (step 1 of {n})</output>'
+            f'<button type="button" class="play">play</button></div>'
+            f'<figcaption>{esc(uid)}: every rollout at the same step; drag the slider or use the arrow keys</figcaption>'
+            f'</figure>')
+
+
 def _video_block(key: str, runs: Sequence[tuple[RunData, dict]], max_videos: int) -> str:
-    """GT | model per run, for the example observations the first run kept."""
+    """Ground truth, then each run's prediction (and its counterfactual rollouts when the example has
+    them), for the example observations the first run kept."""
     first_run, first = runs[0]
     figures = []
     for rel in first.get("examples", [])[:max_videos]:
-        columns, context, labels = [], None, None
+        gt, rows, context, labels, uid = None, [], None, None, rel
         for run, data in runs:
             path = run.root() / rel
             if rel not in data.get("examples", []) or not path.is_file():
                 continue
             with np.load(path, allow_pickle=False) as z:
-                if not columns:
-                    columns.append(("ground truth", z["gt"]))
-                    context, labels = z["context"], [str(s) for s in z["labels"]]
-                    uid = str(z["uid"])
-                if len(z["model"]) == len(columns[0][1]):
-                    columns.append((run.label if len(runs) > 1 else "model", z["model"]))
-        if len(columns) < 2:
+                if gt is None:
+                    gt, context, labels, uid = z["gt"], z["context"], [str(s) for s in z["labels"]], str(z["uid"])
+                name = run.label if len(runs) > 1 else "model"
+                if len(z["model"]) == len(gt):
+                    rows.append((name, z["model"]))
+                for field, what in COUNTERFACTUALS:
+                    if field in z.files and len(z[field]) == len(gt):
+                        rows.append((f"{name}: {what}", z[field]))
+        if gt is None or not rows:
             continue
-        gif = side_by_side_gif(columns, context=context, step_labels=labels)
-        figures.append(f'<figure><img class="rollout-video" alt="prediction video {esc(uid)}" '
-                       f'src="{data_uri(gif, "image/gif")}"><figcaption>{esc(uid)}: context, then '
-                       f'{" | ".join(esc(c[0]) for c in columns)}</figcaption></figure>')
+        figures.append(rollout_figure(uid, gt, rows, context=context, labels=labels))
     if not figures:
         return ""
-    return f'<h3 id="{esc(key)}-videos">Predictions side by side</h3><div class="plots">{"".join(figures)}</div>'
+    return (f'<h3 id="{esc(key)}-videos">Predictions side by side</h3><p class="note">context frames, then the '
+            f'ground truth and each prediction at the step the slider picks ("mirrored actions": the same model from '
+            f'the same context and noise with left and right swapped; "no motion": with zero motion).</p>'
+            f'{"".join(figures)}')
 
 
 def visual_section(key: str, runs: Sequence[tuple[RunData, dict]], max_videos: int = 4,
@@ -260,6 +323,7 @@ def build_report(runs: Sequence[RunData], *, title: str = "arforcing evaluation 
         toc += '<li><a href="#validation">validation loss</a></li>'
     if images:
         toc += '<li><a href="#training-images">training image log</a></li>'
+    script = f"<script>{SLIDER_JS}</script>" if any('class="rollout-video"' in x for x in sections) else ""
     return (
         f'<!DOCTYPE html><html lang="en"><head><meta charset="utf-8"><title>{esc(title)}</title>'
         f'<meta name="viewport" content="width=device-width, initial-scale=1"><style>{CSS}</style></head><body>'
@@ -267,7 +331,8 @@ def build_report(runs: Sequence[RunData], *, title: str = "arforcing evaluation 
         f'comes from the JSON files listed, produced by the commands at the end.</p>'
         f'<table class="runs"><tr><th class="label">run</th><th class="label">path</th><th class="label">visual</th>'
         f'<th>planning files</th></tr>{run_rows}</table><ul class="toc">{toc}<li><a href="#commands">commands</a></li></ul>'
-        f'{"".join(sections)}{plan}{validation}{images}{_commands_section(runs)}</body></html>'
+        f'{"".join(sections)}{plan}{validation}{images}{_commands_section(runs)}'
+        f'{script}</body></html>'
     )
 
 

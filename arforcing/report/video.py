@@ -1,58 +1,77 @@
-"""Side-by-side prediction videos (GT | model A | model B ...) as animated GIF bytes (PIL).
+"""Rollouts for the report as frame strips: one image per rollout, every frame of it once.
 
-Frames are uint8 `(T, H, W, 3)`. Small frames (the embedded world renders 32-64 px) are enlarged
-with nearest-neighbour so pixels stay honest, and every column gets a caption; the context frames
-are shown first (same in every column), then the predicted steps with their time label.
+Frames are uint8 `(T, H, W, 3)`. A strip tiles them row-major, `cols` per row, at the size the page
+shows them, or at the frames' own size when that is smaller: the page enlarges small frames (the
+embedded world renders 32-64 px) with `image-rendering: pixelated`, which is a nearest-neighbour
+enlargement, so pixels stay honest without storing k x k copies of each. Larger frames are
+downscaled (antialiased) to the displayed size. A strip is PNG when that is about as small as
+JPEG (flat synthetic content), else JPEG at quality 90 without chroma subsampling; a video codec
+would need ffmpeg or PyAV, which the project does not depend on. The slider in the page picks a
+frame by its tile position (html.py).
 """
 
 from __future__ import annotations
 
 import io
-from typing import Sequence
+from dataclasses import dataclass
 
 import numpy as np
-from PIL import Image, ImageDraw, ImageFont
+from PIL import Image
 
-_CAPTION_H = 14
-_GAP = 4
-
-
-def _enlarge(frames: np.ndarray, min_size: int) -> np.ndarray:
-    h = frames.shape[1]
-    k = max(1, int(np.ceil(min_size / h)))
-    return frames.repeat(k, axis=1).repeat(k, axis=2) if k > 1 else frames
+MIN_DISPLAY = 128  # frames smaller than this are shown enlarged by an integer factor
+MAX_DISPLAY = 256  # frames larger than this are stored (and shown) downscaled to it
+MAX_COLS = 16  # tiles per strip row (keeps strips of long rollouts well inside image size limits)
+JPEG_QUALITY = 90
+PNG_IF_WITHIN = 1.25  # PNG when it is at most this many times the JPEG's size
 
 
-def _caption(img: Image.Image, text: str, x: int) -> None:
-    ImageDraw.Draw(img).text((x + 2, 1), text, fill=(255, 255, 255), font=ImageFont.load_default())
+@dataclass(frozen=True)
+class Strip:
+    data: bytes
+    mime: str
+    n: int  # frames
+    cols: int  # tiles per row
+    frame_hw: tuple[int, int]  # stored tile size
+    display_hw: tuple[int, int]  # shown tile size (CSS pixels)
 
 
-def side_by_side_gif(columns: Sequence[tuple[str, np.ndarray]], *, context: np.ndarray | None = None,
-                     step_labels: Sequence[str] | None = None, fps: float = 2.0, min_size: int = 128) -> bytes:
-    """One GIF: each column a labelled frame sequence; all columns must have the same length T."""
-    if not columns:
-        raise ValueError("side_by_side_gif needs at least one column")
-    lengths = {len(f) for _, f in columns}
-    if len(lengths) != 1:
-        raise ValueError(f"all columns need the same number of frames; got {sorted(lengths)}")
-    cols = [(label, _enlarge(np.asarray(f, dtype=np.uint8), min_size)) for label, f in columns]
-    ctx = _enlarge(np.asarray(context, dtype=np.uint8), min_size) if context is not None and len(context) else None
-    fh, fw = cols[0][1].shape[1:3]
-    if any(f.shape[1:3] != (fh, fw) for _, f in cols):
-        raise ValueError("all columns need frames of the same size")
-    width = len(cols) * fw + (len(cols) - 1) * _GAP
-    out = []
-    sequence = [("context", [c] * len(cols)) for c in (ctx if ctx is not None else [])]
-    n = next(iter(lengths))
-    sequence += [((step_labels[t] if step_labels else f"step {t + 1}"), [f[t] for _, f in cols]) for t in range(n)]
-    for tag, frames in sequence:
-        canvas = Image.new("RGB", (width, fh + 2 * _CAPTION_H), (20, 20, 20))
-        for i, ((label, _), frame) in enumerate(zip(cols, frames)):
-            x = i * (fw + _GAP)
-            canvas.paste(Image.fromarray(frame), (x, _CAPTION_H))
-            _caption(canvas, label, x)
-        ImageDraw.Draw(canvas).text((2, fh + _CAPTION_H + 1), tag, fill=(230, 200, 90), font=ImageFont.load_default())
-        out.append(canvas)
-    buf = io.BytesIO()
-    out[0].save(buf, format="GIF", save_all=True, append_images=out[1:], duration=int(1000 / fps), loop=0)
-    return buf.getvalue()
+def display_size(h: int, w: int, min_size: int = MIN_DISPLAY, max_size: int = MAX_DISPLAY) -> tuple[int, int]:
+    """The size frames of `h x w` are shown at: small ones x ceil(min_size / h), large ones fit max_size."""
+    if h < min_size:
+        k = -(-min_size // h)
+        return h * k, w * k
+    if max(h, w) > max_size:
+        s = max_size / max(h, w)
+        return max(1, round(h * s)), max(1, round(w * s))
+    return h, w
+
+
+def _encode(img: Image.Image) -> tuple[bytes, str]:
+    png, jpeg = io.BytesIO(), io.BytesIO()
+    img.save(png, format="PNG", optimize=True)
+    img.save(jpeg, format="JPEG", quality=JPEG_QUALITY, subsampling=0)
+    if png.tell() <= PNG_IF_WITHIN * jpeg.tell():
+        return png.getvalue(), "image/png"
+    return jpeg.getvalue(), "image/jpeg"
+
+
+def frame_strip(frames: np.ndarray, *, display_hw: tuple[int, int] | None = None,
+                max_cols: int = MAX_COLS) -> Strip:
+    """One image holding every frame of `frames` (T, H, W, 3) once, tiled `cols` per row."""
+    frames = np.asarray(frames)
+    if frames.ndim != 4 or frames.shape[-1] != 3 or len(frames) == 0:
+        raise ValueError(f"frame_strip needs uint8 frames (T, H, W, 3) with T >= 1, got shape {frames.shape}")
+    frames = frames.astype(np.uint8, copy=False)
+    n, h, w = frames.shape[:3]
+    shown = display_hw or display_size(h, w)
+    if shown[0] < h:  # store at the displayed size
+        frames = np.stack([np.asarray(Image.fromarray(f).resize((shown[1], shown[0]), Image.LANCZOS)) for f in frames])
+        h, w = shown
+    cols = min(n, max_cols)
+    rows = -(-n // cols)
+    canvas = np.zeros((rows * h, cols * w, 3), np.uint8)
+    for k, f in enumerate(frames):
+        r, c = divmod(k, cols)
+        canvas[r * h:(r + 1) * h, c * w:(c + 1) * w] = f
+    data, mime = _encode(Image.fromarray(canvas))
+    return Strip(data, mime, n, cols, (h, w), tuple(shown))

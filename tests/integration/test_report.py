@@ -41,6 +41,23 @@ def _result(base: float, slope: float, fid: bool = True) -> dict:
     return res
 
 
+def _frames(n: int, size: int, rng) -> np.ndarray:
+    """Smooth stand-in frames (a moving gradient plus a little noise), uint8 (n, size, size, 3)."""
+    y, x = np.mgrid[:size, :size] / size
+    out = [np.stack([x + 0.1 * k, y, (x + y) / 2], -1) * 200 + rng.normal(0, 4, (size, size, 3)) for k in range(n)]
+    return np.clip(out, 0, 255).astype(np.uint8)
+
+
+def _example(path: Path, uid: str, n: int, size: int, *, counterfactual: bool, seed: int = 0, n_context: int = 2) -> None:
+    """An example file as arforcing/evaluation/visual.py writes it (with the counterfactual rollouts or not)."""
+    rng = np.random.default_rng(seed)
+    gt = _frames(n, size, rng)
+    extra = {"model_mirrored": gt[:, :, ::-1].copy(), "model_zero": np.repeat(gt[:1], n, 0)} if counterfactual else {}
+    np.savez(path, uid=np.array(uid), context=_frames(n_context, size, rng), gt=gt,
+             model=np.clip(gt.astype(int) + 20, 0, 255).astype(np.uint8),
+             labels=np.array([f"{k + 1}s" for k in range(n)]), **extra)
+
+
 def _visual_json(run_dir: Path, dataset: str, label: str, shift: float, lpips_ok: bool) -> None:
     uids = [f"t{i}:{4 + i}:{i}" for i in range(12)]
     rng = np.random.default_rng(int(shift * 10))
@@ -64,9 +81,7 @@ def _visual_json(run_dir: Path, dataset: str, label: str, shift: float, lpips_ok
             m["results"].pop("lpips")
     examples_dir = run_dir / "work" / f"{dataset}_rollout_4fps" / "examples"
     examples_dir.mkdir(parents=True)
-    frames = rng.integers(0, 255, (3, 16, 16, 3), dtype=np.uint8)
-    np.savez(examples_dir / "t0_4_0.npz", uid=np.array(uids[0]), context=frames[:2], gt=frames,
-             model=np.clip(frames.astype(int) + int(shift * 20), 0, 255).astype(np.uint8), labels=np.array(["1s", "2s", "3s"]))
+    _example(examples_dir / "t0_4_0.npz", uids[0], 3, 16, counterfactual=shift > 0, seed=int(shift * 10))
     data = {
         "schema": "arforcing.eval.visual/1", "dataset": dataset, "mode": "rollout", "mode_name": "rollout_4fps",
         "split": "test", "dataset_fps": 4, "rollout_fps": 4, "horizons_s": HORIZONS, "horizon_frames": [4, 8, 16, 32, 64],
@@ -127,8 +142,8 @@ def test_report_structure(report):
     parser = _Collector()
     parser.feed(page)
     text = " ".join(parser.text)
-    # self-contained: no scripts, no stylesheets or images from elsewhere
-    assert not parser.find("script") and not parser.find("link")
+    # self-contained: no stylesheets, scripts or images from elsewhere; one inline script (the slider)
+    assert not parser.find("link") and len(parser.find("script")) == 1 and not parser.find("script")[0]
     for tag, attrs in parser.tags:
         for key in ("src", "href"):
             value = attrs.get(key)
@@ -137,7 +152,17 @@ def test_report_structure(report):
     plots = parser.find("img", "metric-plot")
     assert {p["data-metric"] for p in plots} == {"psnr", "lpips", "fid"}
     assert all(p["src"].startswith("data:image/png;base64,") for p in plots)
-    assert len(parser.find("img", "rollout-video")) == 1 and parser.find("img", "rollout-video")[0]["src"].startswith("data:image/gif")
+    # one rollout figure: context, ground truth, each run's prediction, the counterfactuals of the run
+    # whose example file has them, all stepped by one slider
+    (figure,) = parser.find("figure", "rollout-video")
+    assert json.loads(figure["data-labels"]) == ["1s", "2s", "3s"]
+    (slider,) = parser.find("input", "rollout-slider")
+    assert slider["type"] == "range" and (slider["min"], slider["max"]) == ("0", "2")
+    strips = parser.find("img", "strip")
+    assert [a["alt"] for a in strips] == ["ground truth", "parallel", "arforcing", "arforcing: mirrored actions",
+                                          "arforcing: no motion"]
+    assert all(a["src"].startswith(("data:image/png;base64,", "data:image/jpeg;base64,")) for a in strips)
+    assert len(parser.find("img", "context-strip")) == 1 and "data:image/gif" not in page
     assert len(parser.find("img", "trajectory-plot")) == 1
     # every results table lists both baselines; LPIPS absent in run 'arforcing' is said so
     tables = parser.find("table", "results")
@@ -180,6 +205,8 @@ def test_report_renders_in_headless_chromium(report, tmp_path):
     dom = proc.stdout
     assert "<h1>test report</h1>" in dom
     assert dom.count('class="metric-plot"') == 3 and dom.count('class="rollout-video"') == 1
+    # the slider script ran: it placed every strip at step 1 and wrote the step into the output
+    assert dom.count("transform: translate(0px, 0px)") == 5 and "1s (step 1 of 3)" in dom
     assert 'class="trajectory-plot"' in dom
     console = [line for line in proc.stderr.splitlines() if "CONSOLE" in line or "Uncaught" in line]
     assert not console, console
@@ -205,3 +232,35 @@ def test_training_image_log_is_embedded_first_last_and_between(tmp_path):
     (run / "images").rename(tmp_path / "moved")
     with pytest.raises(ValueError, match="no image log"):
         write_report([run], tmp_path / "r2.html")
+
+
+def test_report_stores_each_rollout_frame_once_at_its_own_size(tmp_path):
+    """The page is bounded by its content: each frame of each rollout stored once, not enlarged, not
+    repeated per step (as a GIF of side-by-side frames is). Without the counterfactuals: no such rows."""
+    from arforcing.report.video import display_size
+
+    run = tmp_path / "run"
+    run.mkdir()
+    _visual_json(run, "recon", "parallel", 0.0, lpips_ok=True)
+    data = json.loads((run / "visual_recon_rollout_4fps.json").read_text())
+    examples = run / "work" / "recon_rollout_4fps" / "examples"
+    n, size, n_context = 64, 32, 4
+    rels = []
+    for i, cf in enumerate((True, False)):
+        _example(examples / f"e{i}.npz", f"t{i}:4:0", n, size, counterfactual=cf, seed=i, n_context=n_context)
+        rels.append(str((examples / f"e{i}.npz").relative_to(run)))
+    data["examples"] = rels
+    (run / "visual_recon_rollout_4fps.json").write_text(json.dumps(data))
+    page = write_report([run], tmp_path / "r.html", max_videos=2).read_bytes()
+    bare = write_report([run], tmp_path / "bare.html", max_videos=0).read_bytes()
+    rollouts = (1 + 1 + 2) + (1 + 1)  # ground truth, model, (mirrored actions, no motion) per example
+    raw = rollouts * n * size * size * 3 + 2 * n_context * size * size * 3
+    images = rollouts + 2
+    # base64 of each image at most its raw pixels (+1 % zlib/PNG framing, 2 KiB headers), 1 KiB of markup per image
+    bound = len(bare) + 4 / 3 * (1.01 * raw + 2048 * images) + 1024 * images + 4096
+    assert len(page) <= bound, (len(page), bound)
+    print(f"report {len(page)} bytes, {len(bare)} without rollouts, bound {bound:.0f}")
+    assert display_size(size, size) == (128, 128)  # shown 4x: a GIF at the shown size would be 16x the pixels
+    text = page.decode()
+    assert text.count('class="strip"') == rollouts and text.count('class="rollout-slider"') == 2
+    assert text.count('alt="model: mirrored actions"') == 1 and text.count('alt="model: no motion"') == 1
