@@ -154,8 +154,9 @@ class Trainer:
             shard_fsdp(self.ema.module)
         self.params = [p for p in self.wrapped.parameters() if p.requires_grad]
         o = cfg.optim
+        fused = {"fused": True} if o.fused else {}  # default: torch's choice (for-loop on CPU, foreach on CUDA)
         self.optimizer = torch.optim.AdamW(self.params, lr=o.lr, betas=tuple(o.betas), eps=o.eps,
-                                           weight_decay=o.weight_decay)
+                                           weight_decay=o.weight_decay, **fused)
         seed = cfg.train.seed
         self.generators = {
             # per-rank stream: diffusion t, noise, tokenizer posterior samples
@@ -178,6 +179,10 @@ class Trainer:
             loss_scale=1.0 / o.grad_accum, autocast_dtype=autocast_dtype(cfg.train.precision, env.device),
             grad_sync=partial(grad_sync, self.wrapped), tokenizer=self.tokenizer,
         )
+        if cfg.train.compile:
+            # in place (nn.Module.compile): the same module object, so state_dict keys, the EMA (copied
+            # above, stays eager), DDP/FSDP and every checkpoint stay as they are; compiles on the first step
+            self.wrapped.compile()
 
     def _load_opts(self) -> StateDictOptions:
         return StateDictOptions(full_state_dict=True) if self.env.mode == "fsdp" else StateDictOptions()
