@@ -210,7 +210,10 @@ def test_visual_rollout_eval_reports_world_metrics_for_the_model_and_both_baseli
     res = run_visual_eval(pred, cfg, tmp_path, suite=MetricSuite("psnr", verbose=False), progress=False)
     assert res["world_metrics"]["world_digest"] == world_digest(world, [ENV])
     assert res["world_metrics"]["evaluated_dataset_in_training"] is True
-    assert [k for k in pred.keeps if k is not None][0] == [2, 3, 6, 7]  # each scored step and the one before
+    # the true rollout keeps each scored step and the one before; the counterfactual-action rollouts
+    # (action response) only the scored steps
+    keeps = [k for k in pred.keeps if k is not None]
+    assert [2, 3, 6, 7] in keeps and all(k in ([2, 3, 6, 7], [3, 7]) for k in keeps)
     assert set(WORLD_METRICS) <= set(res["metrics"])
     n = res["n_observations"]
     for stream in ("model", "copy_last", "mean_frame"):
