@@ -46,6 +46,8 @@ class ModelConfig:
     # training zeroes the action embedding of this share of samples, for classifier-free guidance on the
     # action at sampling time (0 = NWM)
     action_dropout: float = 0.0
+    # rel_t is multiplied by this before NWM's sinusoidal embedding (1 = NWM's function)
+    time_scale: float = 1.0
 
     def options(self) -> dict:
         """The CDiT constructor arguments besides the size's architecture."""
@@ -446,6 +448,8 @@ def _validate(cfg: Config) -> None:
         raise ConfigError(f"data.next_frame_share = {cfg.data.next_frame_share}: expected a share in [0, 1]")
     if not 0.0 <= cfg.model.action_dropout < 1.0:
         raise ConfigError(f"model.action_dropout = {cfg.model.action_dropout}: expected a probability in [0, 1)")
+    if not 0.0 < cfg.model.time_scale < float("inf"):
+        raise ConfigError(f"model.time_scale = {cfg.model.time_scale}: expected a finite number > 0")
     if not 0.0 < cfg.model.action_scale < float("inf"):
         raise ConfigError(f"model.action_scale = {cfg.model.action_scale}: expected a finite number > 0")
     if len(cfg.optim.betas) != 2:

@@ -77,6 +77,7 @@ def _model_dir_config(directory: Path, overrides: dict) -> Config:
     m.input_size, m.context_size, m.in_channels = cdit.input_size, cdit.context_size, cdit.in_channels
     m.learn_sigma, m.context_noise_embed = cdit.learn_sigma, cdit.context_noise_embed
     m.x0_residual, m.action_scale, m.action_dropout = cdit.x0_residual, cdit.action_scale, cdit.action_dropout
+    m.time_scale = cdit.time_scale
     for key, value in overrides.items():
         setattr(cfg.data, key, value)
     return cfg

@@ -48,6 +48,7 @@ class CDiTConfig:
     x0_residual: bool = False
     action_scale: float = 1.0
     action_dropout: float = 0.0
+    time_scale: float = 1.0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -85,6 +86,9 @@ class CDiT(nn.Module):
             embedding (max period 10000) barely varies over the small values of one step's motion
             (|dyaw| ~ 0.1 rad, normalised dy ~ 0.005); a larger scale spreads them over its
             frequencies. Adds no parameters; 1 = NWM's function exactly.
+        time_scale: rel_t (the target's frame offset / 128) is multiplied by this before its
+            sinusoidal embedding, for the same reason as action_scale: offsets of a few frames give
+            rel_t ~ 0.01, where the embedding barely varies. 1 = NWM's function exactly.
         action_dropout: in training mode, each sample's action embedding is zeroed with this
             probability (drawn from the global RNG, which checkpoints record), so the same network
             also predicts without its action: what classifier-free guidance on the action
@@ -102,11 +106,15 @@ class CDiT(nn.Module):
     def __init__(self, input_size: int = 32, context_size: int = 2, patch_size: int = 2, in_channels: int = 4,
                  hidden_size: int = 1152, depth: int = 28, num_heads: int = 16, mlp_ratio: float = 4.0,
                  learn_sigma: bool = True, context_noise_embed: bool = False, x0_residual: bool = False,
-                 action_scale: float = 1.0, action_dropout: float = 0.0, generator: torch.Generator | None = None):
+                 action_scale: float = 1.0, action_dropout: float = 0.0, time_scale: float = 1.0,
+                 generator: torch.Generator | None = None):
         super().__init__()
         self.config = CDiTConfig(input_size, context_size, patch_size, in_channels, hidden_size, depth,
                                  num_heads, mlp_ratio, learn_sigma, context_noise_embed, x0_residual,
-                                 float(action_scale), float(action_dropout))
+                                 float(action_scale), float(action_dropout), float(time_scale))
+        if not 0.0 < time_scale < float("inf"):
+            raise ValueError(f"time_scale must be a finite number > 0, got {time_scale}")
+        self.time_scale = float(time_scale)
         if not 0.0 <= action_dropout < 1.0:
             raise ValueError(f"action_dropout must be in [0, 1), got {action_dropout}")
         self.action_dropout = float(action_dropout)
@@ -213,7 +221,11 @@ class CDiT(nn.Module):
         """
         if tuple(rel_t.shape) != (y.shape[0],):
             raise ValueError(f"expected rel_t of shape ({y.shape[0]},), got {tuple(rel_t.shape)}")
-        return self.time_embedder(rel_t) + self.action_embedding(y)
+        return self.time_embedding(rel_t) + self.action_embedding(y)
+
+    def time_embedding(self, rel_t: torch.Tensor) -> torch.Tensor:
+        """`time_embedder(time_scale * rel_t)`, `(B, D)`."""
+        return self.time_embedder(rel_t * self.time_scale if self.time_scale != 1.0 else rel_t)
 
     def action_embedding(self, y: torch.Tensor, drop: torch.Tensor | None = None) -> torch.Tensor:
         """`y_embedder(action_scale * y)`, `(B, D)`; rows where `drop` (B,) is True are zero, as are
@@ -230,7 +242,7 @@ class CDiT(nn.Module):
 
     def unconditional_frame_condition(self, rel_t: torch.Tensor) -> torch.Tensor:
         """`embed_frame_condition` with no action (its embedding zero, as action dropout trains it)."""
-        return self.time_embedder(rel_t)
+        return self.time_embedding(rel_t)
 
     def embed_condition(self, t: torch.Tensor, y: torch.Tensor, rel_t: torch.Tensor) -> torch.Tensor:
         """The vector every adaLN sees: `c (B, D) = t_emb(t) + (time_emb(rel_t) + action_emb(y))`.

@@ -347,3 +347,15 @@ def test_action_dropout_zeroes_the_action_of_some_samples_in_training_only():
     assert not (model.action_embedding(y) == 0).all(dim=1).any()
     with pytest.raises(ValueError, match="action_dropout"):
         CDiT_models["CDiT-N/2"](input_size=8, context_size=2, action_dropout=1.0)
+
+
+def test_time_scale_multiplies_rel_t_before_the_embedding_and_keeps_the_state_dict():
+    trained = _random_model(input_size=8, context_size=2)
+    scaled = CDiT_models["CDiT-N/2"](input_size=8, context_size=2, time_scale=4.0).eval()
+    scaled.load_state_dict(trained.state_dict(), strict=True)
+    inp = _inputs(trained)
+    with torch.no_grad():
+        assert torch.equal(scaled(**inp), trained(**{**inp, "rel_t": inp["rel_t"] * 4.0}))
+    assert model_config("CDiT-N/2").time_scale == 1.0
+    with pytest.raises(ValueError, match="time_scale"):
+        CDiT_models["CDiT-N/2"](input_size=8, context_size=2, time_scale=-1.0)
