@@ -1,7 +1,8 @@
-# The measured CPU base-model recipe for the embedded world (docs/RESULTS.md, "Base-model recipe",
-# try t4): CDiT-M/8 (1.12M parameters) predicting x0 as a residual on the last context frame, 32x32 pixels
-# (16 tokens per frame), next-frame targets only, 2,200 steps (~300 CPU-s on one thread). Measured with
-# DDIM 2 steps and clipping: evaluate with `--steps ddim2 --clip-denoised` (a fresh model is copy-last).
+# The measured CPU base-model recipe for the embedded world (docs/RESULTS.md, "Action following"): CDiT-M/8
+# (1.12M parameters) predicting x0 (no residual on the last context frame: with one, the model barely follows
+# its actions), 32x32 pixels (16 tokens per frame), next-frame targets only with 32 distinct contexts per step
+# (NWM's multi-offset targets do not follow actions at this budget), 2,400 steps (~180 CPU-s on one thread).
+# Evaluate with `--steps trailing2 --clip-denoised`, as the demo does.
 base: base.yaml
 model:
   name: CDiT-M/8
@@ -9,7 +10,7 @@ model:
   in_channels: 3
   context_size: 4
   learn_sigma: false
-  x0_residual: true
+  x0_residual: false
 diffusion:
   parameterization: x0
 data:
@@ -32,5 +33,5 @@ objective:
   name: parallel
 train:
   batch_size: 32
-  max_steps: 2200  # budget by steps: the loss drops between ~1k and ~2k steps
+  max_steps: 2400  # the demo's pretraining budget
   num_threads: 1

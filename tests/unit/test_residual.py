@@ -153,8 +153,9 @@ def test_build_residual_x0_and_recipe_config():
     assert model.x0_residual is True
     assert build_diffusion(_cfg("x0")).mean_type is MeanType.START_X
     cfg = load_config("configs/world/recipe.yaml")
-    assert (cfg.model.name, cfg.model.x0_residual, cfg.diffusion.parameterization) == ("CDiT-M/8", True, "x0")
-    assert (cfg.data.min_goal, cfg.data.max_goal, cfg.data.goals_per_obs, cfg.train.max_steps) == (1, 1, 1, 2200)
+    assert (cfg.model.name, cfg.model.x0_residual, cfg.diffusion.parameterization) == ("CDiT-M/8", False, "x0")
+    assert (cfg.data.min_goal, cfg.data.max_goal, cfg.data.goals_per_obs, cfg.train.batch_size,
+            cfg.train.max_steps) == (1, 1, 1, 32, 2400)
 
 
 @pytest.mark.parametrize("source", ["x0_same_t", "x0_capped_t", "sampler"])

@@ -15,10 +15,11 @@ arms:  # after quick's parallel and ar_L8
     overrides: [objective.name=ar_forcing, objective.len_traj_pred=8, objective.context_source=sampler,
                 objective.sampler_chain=trailing2, objective.sampler_clip=true]
     label: AR Forcing L=8, sampler context
-  next_frame:
-    # the next-frame teacher-forcing schedule: one target per context, exactly one frame ahead
-    overrides: [data.goals_per_obs=1, data.min_goal=1, data.max_goal=1]
-    label: next-frame teacher forcing
+  nwm_offsets:
+    # NWM's own parallel supervision continued from the next-frame base: 4 goals per context at offsets in
+    # [-16, 16] frames (NWM's +-64 scaled to the world's 100-frame trajectories), rel_t = offset / 128
+    overrides: [data.goals_per_obs=4, data.min_goal=-16, data.max_goal=16]
+    label: continued NWM-style parallel (4 goals at offsets -16..16)
   ar_L4:
     overrides: [objective.name=ar_forcing, objective.len_traj_pred=4]
     role: ablation

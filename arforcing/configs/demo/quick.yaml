@@ -36,7 +36,9 @@ model:
   context_size: 4
   learn_sigma: false
   context_noise_embed: false
-  x0_residual: true
+  # no x0 residual on the last context frame: with it, "copy the last frame" is the network's zero and the
+  # model barely follows its actions (docs/RESULTS.md, the action-following search)
+  x0_residual: false
   action_scale: 1.0
 
 diffusion:
@@ -45,9 +47,11 @@ diffusion:
   parameterization: x0
 
 # Optimisation of the pretraining and of every arm (an arm's overrides change the rest): the CPU recipe's
-# optimiser (lr 2e-3, EMA 0.99) with NWM's parallel supervision: 4 goals per context at offsets in [-16, 16]
-# frames (4 s each way: NWM's +-64 frames scaled to the world's 100-frame trajectories), 8 contexts x 4 goals =
-# 32 supervised frames per optimizer step.
+# optimiser (lr 2e-3, EMA 0.99). Supervision is next-frame parallel supervision: 32 contexts per step, one target
+# each, one frame ahead (rel_t = 1/128, the rollout's own transition). This deviates from NWM, which draws 4 goals
+# per context at offsets across a window: at this budget a model trained that way does not follow its actions
+# (the action-following search in docs/RESULTS.md: 0.0 dB response at offsets +-16, +-4, and with 25-75% of the
+# targets at +1), while next-frame targets with 32 distinct contexts per step do.
 train:
   lr: 2.0e-3
   warmup_steps: 100
@@ -55,10 +59,10 @@ train:
   grad_clip: 1.0
   ema_decay: 0.99
   ema_warmup: false
-  batch_size: 8
-  goals_per_obs: 4
-  min_goal: -16
-  max_goal: 16
+  batch_size: 32
+  goals_per_obs: 1
+  min_goal: 1
+  max_goal: 1
   pretrain_steps: 2400
   fork_steps: 700  # optimizer steps of every forked arm (compute-matched across arms)
   checkpoint_every: 100
@@ -70,7 +74,7 @@ train:
 # A file with `base:` adds arms, changes an arm's fields (the others are kept) or drops one (`NAME: null`).
 arms:
   parallel:
-    label: continued NWM-style parallel
+    label: continued parallel (next-frame targets)
   ar_L8:
     overrides: [objective.name=ar_forcing, objective.len_traj_pred=8]
     label: AR Forcing L=8 (x0 at the training t)
@@ -106,7 +110,9 @@ eval:
   world_metrics_steps: 700
   policy_steps: 0  # no GNM / NoMaD rows
   policy_proposals: [16, 32]
-  eval_fork_point: false
+  # the mirrored and zero-motion rollouts that score whether each model follows its actions, up to 8 s
+  action_response_max_s: 8
+  eval_fork_point: true  # the pretrained base is evaluated too: it must follow its actions like the arms
   heldout: true
 
 seeds: 1
