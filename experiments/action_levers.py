@@ -39,19 +39,20 @@ def _train_envs(demo: Path) -> list[str]:
 
 
 def _evaluate(demo: Path, run: Path, eval_dir: Path, horizons: tuple[float, ...], samples: int,
-              guidance: float = 1.0) -> list[str]:
+              guidance: float = 1.0, steps: str = "trailing2") -> list[str]:
     from arforcing.evaluation.visual import VisualEvalConfig, run_visual_eval
     from arforcing.evaluation.world_model import CheckpointPredictor, load_world_model
     from arforcing.metrics import MetricSuite
 
     train_envs = _train_envs(demo)
     wm = load_world_model(run, which="ema")
-    predictor = CheckpointPredictor(wm, sampler="ddim", steps="trailing2", checkpoint=run, clip_denoised=True,
+    steps = int(steps) if steps.isdigit() else steps
+    predictor = CheckpointPredictor(wm, sampler="ddim", steps=steps, checkpoint=run, clip_denoised=True,
                                     action_guidance=guidance)
     suite = MetricSuite(("psnr",), verbose=False)
     for env in train_envs:
         cfg = VisualEvalConfig(root=str(demo / "data"), dataset=env, mode="rollout", fps=4, horizons=horizons,
-                               goals_per_obs=1, metrics=("psnr",), sampler="ddim", steps="trailing2", seed=0,
+                               goals_per_obs=1, metrics=("psnr",), sampler="ddim", steps=steps, seed=0,
                                batch_size=16, max_samples=samples, n_boot=1000, video_samples=1,
                                mean_frame_from=tuple(train_envs), world_metrics=str(demo / "world_metrics"))
         run_visual_eval(predictor, cfg, eval_dir, suite=suite, progress=False)
@@ -112,6 +113,7 @@ def main(argv=None) -> int:
     ap.add_argument("--run", type=Path, help="evaluate this finished run instead of training one")
     ap.add_argument("--samples", type=int, default=12, help="observations per environment")
     ap.add_argument("--guidance", type=float, default=1.0, help="classifier-free guidance scale on the action")
+    ap.add_argument("--steps", default="trailing2", help="the sampler's chain (the demo's: trailing2)")
     ap.add_argument("--horizons", default="1,2,4")
     ap.add_argument("--table", type=Path, help="print OUT/levers.jsonl as a markdown table and exit")
     ap.add_argument("overrides", nargs="*")
@@ -131,12 +133,13 @@ def main(argv=None) -> int:
     start = time.process_time()
     eval_dir = args.out / "eval" / args.name
     _evaluate(args.demo, run, eval_dir, tuple(float(h) for h in args.horizons.split(",")), args.samples,
-              args.guidance)
+              args.guidance, args.steps)
     from arforcing.demo.summary import EvalRun, build_summary
 
     summary = build_summary([EvalRun(args.name, 0, eval_dir)], {"train_envs": _train_envs(args.demo)}, reference=args.name,
                             n_boot=1000)
-    row = _row(args.name, overrides + ([f"(eval) action guidance {args.guidance:g}"] if args.guidance != 1 else []),
+    row = _row(args.name, overrides + ([f"(eval) action guidance {args.guidance:g}"] if args.guidance != 1 else [])
+               + ([f"(eval) DDIM {args.steps}"] if args.steps != "trailing2" else []),
                summary, train_cpu, time.process_time() - start)
     with open(args.out / "levers.jsonl", "a") as f:
         f.write(json.dumps(row) + "\n")
