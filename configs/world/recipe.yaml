@@ -1,11 +1,11 @@
-# The measured CPU base-model recipe for the embedded world (docs/RESULTS.md, "Action following"): CDiT-M/8
-# (1.12M parameters) predicting x0 (no residual on the last context frame: with one, the model barely follows
-# its actions), 32x32 pixels (16 tokens per frame), next-frame targets only with 32 distinct contexts per step
-# (NWM's multi-offset targets do not follow actions at this budget), 2,400 steps (~180 CPU-s on one thread).
+# The measured CPU base-model recipe for the embedded world (docs/RESULTS.md, "Action following"): CDiT-N/4
+# (patch 4, width 64, depth 2) predicting x0 (no residual on the last context frame: with one, the model barely
+# follows its actions), 32x32 pixels (64 tokens per frame), next-frame targets only with 32 distinct contexts per
+# step (NWM's multi-offset targets do not follow actions at this budget), 2,400 steps (~280 CPU-s on one thread).
 # Evaluate with `--steps trailing2 --clip-denoised`, as the demo does.
 base: base.yaml
 model:
-  name: CDiT-M/8
+  name: CDiT-N/4
   input_size: 32
   in_channels: 3
   context_size: 4

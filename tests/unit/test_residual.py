@@ -153,7 +153,7 @@ def test_build_residual_x0_and_recipe_config():
     assert model.x0_residual is True
     assert build_diffusion(_cfg("x0")).mean_type is MeanType.START_X
     cfg = load_config("configs/world/recipe.yaml")
-    assert (cfg.model.name, cfg.model.x0_residual, cfg.diffusion.parameterization) == ("CDiT-M/8", False, "x0")
+    assert (cfg.model.name, cfg.model.x0_residual, cfg.diffusion.parameterization) == ("CDiT-N/4", False, "x0")
     assert (cfg.data.min_goal, cfg.data.max_goal, cfg.data.goals_per_obs, cfg.train.batch_size,
             cfg.train.max_steps) == (1, 1, 1, 32, 2400)
 

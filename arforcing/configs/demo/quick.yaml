@@ -30,7 +30,9 @@ tokenizer:
 # The recipe's model and diffusion (docs/RESULTS.md, configs/world/recipe.yaml), the trainer's own config
 # sections; model.input_size / in_channels 0 = the tokenizer's latent geometry.
 model:
-  name: CDiT-M/8
+  # patch 4 (64 tokens per 32 px frame, width 64, depth 2): at ~1.3x CDiT-M/8's training cost it follows its
+  # actions best of the sizes tried (docs/RESULTS.md, the action-following search)
+  name: CDiT-N/4
   input_size: 0
   in_channels: 0
   context_size: 4
