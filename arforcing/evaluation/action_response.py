@@ -21,11 +21,11 @@ observations and on the turning ones (|sum dyaw| > `TURN_THRESHOLD_RAD` at that 
 mirrored straight drive is the same drive. `out_diff` next to `frame_change` says how much of the
 motion the model shows depends on the action.
 
-Where the dataset was made by `arforcing world generate`, the simulator re-renders the true and the
-counterfactual paths (`ar/world_*`, `(B, H)`): the score a model that followed its actions exactly
-would get, through the same image pipeline (the renders are not JPEG-compressed, the ground truth
-is, so the true path's PSNR is high but finite). The mirrored path is rendered as commanded, without
-collision stops: the model is not told about walls either.
+Where the dataset was made by `arforcing world generate`, the simulator drives each action sequence
+from the observation's pose and renders what the robot sees (`ar/world_*`, `(B, H)`): the score a
+model that followed its actions exactly would get, through the same image pipeline (the renders are
+not JPEG-compressed, the ground truth is, so the true path's PSNR is high but finite). The simulator
+stops the robot at walls, as it would stop a real one; the true actions replay the recorded path.
 """
 
 from __future__ import annotations
@@ -35,7 +35,6 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
-from arforcing.data.actions import to_local
 from arforcing.data.registry import DatasetSpec
 from arforcing.evaluation import stats
 from arforcing.metrics.pixel import psnr
@@ -86,8 +85,9 @@ class ActionResponse:
     rollout: `(x_cond (B*G, K, ...), actions (B*G, n, 3), keep) -> (B*G, len(keep), 3, S, S)`, with
         the evaluation's own noise (the caller passes fresh generators seeded exactly as for the
         true rollout).
-    world_paths: optional `(observations, kind) -> (B, H, 3, S, S)` re-rendered ground truth of
-        the true path (kind "true") and of each counterfactual path.
+    world_paths: optional `(observations, actions (B, n, 3), steps) -> (B, len(steps), 3, S, S)`:
+        the simulator driven by those normalised actions from each observation's pose, rendered at
+        the given 0-based steps.
     """
 
     def __init__(self, spec: DatasetSpec, steps: Sequence[int],
@@ -121,11 +121,12 @@ class ActionResponse:
             out[f"{PREFIX}psnr/{kind}"] = _psnr(cf, tgt)
             out[f"{PREFIX}out_diff/{kind}"] = _mean_abs(pred, cf)
         if self.world_paths is not None:
-            true = self.world_paths(observations, "true")[:, :h]
+            y_obs = y[::g, :n]
+            true = self.world_paths(observations, y_obs, self.steps)
             out[f"{PREFIX}world_psnr/true"] = _psnr(true, targets)
             out[f"{PREFIX}world_frame_change"] = _mean_abs(true, x[::g, -1].unsqueeze(1).expand_as(true))
             for kind in COUNTERFACTUALS:
-                cf = self.world_paths(observations, kind)[:, :h]
+                cf = self.world_paths(observations, counterfactual_actions(y_obs, kind, self.spec), self.steps)
                 out[f"{PREFIX}world_psnr/{kind}"] = _psnr(cf, targets)
                 out[f"{PREFIX}world_out_diff/{kind}"] = _mean_abs(true, cf)
         return out
@@ -196,9 +197,10 @@ def results(merged: dict[str, np.ndarray], horizons_s: Sequence[float], *, seed:
 
 # ------------------------------------------------------------------------------ the world reference
 def world_path_renderer(root, dataset: str, trajs: dict, plan, image_size: int
-                        ) -> tuple[Callable[[list, str], torch.Tensor] | None, str]:
-    """`(observations, kind) -> (B, H, 3, S, S)` re-renders of each path in the dataset's simulator, or
-    (None, why not) for a dataset that was not made by `arforcing world generate`."""
+                        ) -> tuple[Callable[[list, torch.Tensor, Sequence[int]], torch.Tensor] | None, str]:
+    """`(observations, actions, steps) -> (B, len(steps), 3, S, S)`: the dataset's simulator driven by
+    each observation's normalised per-step actions from its recorded pose, or (None, why not) for a
+    dataset that was not made by `arforcing world generate`."""
     from pathlib import Path
 
     from PIL import Image
@@ -212,25 +214,20 @@ def world_path_renderer(root, dataset: str, trajs: dict, plan, image_size: int
         world_for = world_factory_for(root, dataset)
     except (ValueError, FileNotFoundError, KeyError) as err:
         return None, f"no simulator: {err}"
+    if plan.stride != 1:
+        return None, f"no simulator reference: a rollout step spans {plan.stride} frames, the simulator steps one"
 
-    offsets = np.asarray(plan.frame_offsets)
-
-    def render(observations: list, kind: str) -> torch.Tensor:
-        frames = []
-        for o in observations:
+    def render(observations: list, actions: torch.Tensor, steps: Sequence[int]) -> torch.Tensor:
+        keep, frames = set(steps), []
+        for o, acts in zip(observations, actions.double().numpy()):
             t, world = trajs[o.traj], world_for(o.traj)
-            origin, heading = t.position[o.curr_time], float(t.yaw[o.curr_time])
-            idx = o.curr_time + offsets
-            local = to_local(t.position[idx], origin, heading)  # metres in the current frame
-            dyaw = t.yaw[idx] - heading
-            if kind == "mirrored":
-                local, dyaw = local * np.array([1.0, -1.0]), -dyaw
-            elif kind == "zero":
-                local, dyaw = np.zeros_like(local), np.zeros_like(dyaw)
-            c, s = np.cos(heading), np.sin(heading)
-            xy = origin + local.dot(np.array([[c, -s], [s, c]]).T)
-            poses = np.concatenate([xy, (heading + dyaw)[:, None]], axis=1)
-            frames.append(torch.stack([pil_to_model(Image.fromarray(world.render(p)), image_size) for p in poses]))
+            world.pose = np.array([*t.position[o.curr_time], float(t.yaw[o.curr_time])], dtype=np.float64)
+            seen = []
+            for k, a in enumerate(acts[: max(steps) + 1]):
+                frame, _, _ = world.step(a, normalized=True)
+                if k in keep:
+                    seen.append(pil_to_model(Image.fromarray(frame), image_size))
+            frames.append(torch.stack(seen))
         return torch.stack(frames)
 
     return render, ""
