@@ -156,7 +156,8 @@ def _available_ram() -> float | None:
 
 
 def _gib(n: float) -> str:
-    return f"{n / 2**30:.2f} GiB"
+    """A size for a message: GiB from 1 GiB on, MiB below (never "0.00 GiB")."""
+    return f"{n / 2**30:.2f} GiB" if n >= 2**30 else f"{n / 2**20:.1f} MiB"
 
 
 def check_resources(cfg: GenerateConfig) -> dict[str, float]:
@@ -332,6 +333,9 @@ def generate(cfg: GenerateConfig) -> dict:
     root = cfg.out
     _check_targets(cfg, root)
     old_manifest = _read_manifest(root)
+    # a root holds one world setting: refuse a conflict before generating anything
+    merge_manifest(old_manifest, {**_manifest_settings(cfg), "envs": {e: {} for e in cfg.resolved.envs}},
+                   root / "world" / "manifest.json")
     estimate = check_resources(cfg)
     created = not root.exists()
     root.mkdir(parents=True, exist_ok=True)
@@ -358,19 +362,26 @@ def generate(cfg: GenerateConfig) -> dict:
     return merged
 
 
-def _generate_into(root: Path, cfg: GenerateConfig) -> tuple[dict, int, float]:
-    """Write every dataset of the run under `root` (the staging directory); no registry entries."""
+def _manifest_settings(cfg: GenerateConfig) -> dict:
+    """The world settings a manifest records (its `envs` still empty)."""
     p = cfg.resolved
     height, width = frame_shape(p.size, ASPECT)
-    all_paths = {name: DatasetPaths(root, name) for name in p.envs}
-    counts = {n: (p.heldout_trajectories if get_env(n).heldout else p.trajectories) for n in p.envs}
-    manifest = {
+    return {
         "generator": "arforcing.world", "format_version": 1, "preset": p.name, "seed": cfg.seed,
         "size": [height, width], "fov_deg": cfg.fov_deg, "supersample": cfg.supersample,
         "jpeg_quality": cfg.quality, "step_scale": cfg.step_scale, "turn_scale": cfg.turn_scale,
         "texture_detail": cfg.texture_detail, "frames": p.frames, "context_size": CONTEXT,
         "eval_horizon": p.eval_horizon, "nav_horizon": p.nav_horizon, "envs": {},
     }
+
+
+def _generate_into(root: Path, cfg: GenerateConfig) -> tuple[dict, int, float]:
+    """Write every dataset of the run under `root` (the staging directory); no registry entries."""
+    p = cfg.resolved
+    all_paths = {name: DatasetPaths(root, name) for name in p.envs}
+    counts = {n: (p.heldout_trajectories if get_env(n).heldout else p.trajectories) for n in p.envs}
+    manifest = _manifest_settings(cfg)
+    height = manifest["size"][0]
     started, total_frames = time.perf_counter(), 0
     bar = tqdm(total=sum(counts.values()), desc="world generate", unit="traj", disable=not cfg.progress)
     for name in p.envs:

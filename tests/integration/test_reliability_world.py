@@ -102,11 +102,24 @@ def test_generating_another_env_merges_the_manifest(office):
     assert main(["data", "check", str(office), "--dataset", "world_office", "--horizon", "8"]) == 0
 
 
-def test_other_settings_for_another_env_are_refused(office):
+def test_other_settings_for_another_env_are_refused(office, monkeypatch):
+    import arforcing.world.generate as gen
+
     before = hashes(office)
+
+    def must_not_run(*a, **k):
+        raise AssertionError("the conflict must be found before any trajectory is generated")
+
+    monkeypatch.setattr(gen, "_generate_into", must_not_run)
     with pytest.raises(ValueError, match=r"world_office were generated with other settings \(.*size"):
         generate(GenerateConfig(out=office, envs=("world_garden",), **{**TINY, "size": 32}))
     assert hashes(office) == before
+
+
+def test_small_sizes_in_messages_are_not_zero_gib():
+    from arforcing.world.generate import _gib
+
+    assert _gib(3 * 2**20) == "3.0 MiB" and _gib(5 * 2**30) == "5.00 GiB"
 
 
 def test_unrelated_directory_keeps_its_manifest_and_registry_comments(tmp_path):
