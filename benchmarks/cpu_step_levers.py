@@ -2,8 +2,8 @@
 
     python benchmarks/cpu_step_levers.py [--json] [--quick] [--configs baseline,compile,...] [--rounds 3]
 
-The step is the base-model recipe (configs/world/recipe.yaml): CDiT-M/8 (1.12 M parameters) on
-3x32x32 pixel latents, 4 context frames, x0 parameterization with x0_residual, no learned sigma,
+The step is the base-model recipe (configs/world/recipe.yaml): CDiT-N/4 (0.32 M parameters) on
+3x32x32 pixel latents, 4 context frames, x0 parameterization without residual, no learned sigma,
 the parallel objective with one target per item (batch 32 = 32 supervised frames per optimizer
 step), AdamW lr 2e-3, grad clip 1.0, EMA 0.99, fp32, 1 intra-op thread. Every configuration runs
 in a fresh subprocess through the real trainer (`Trainer.setup` / `Trainer.train_step`: objective,

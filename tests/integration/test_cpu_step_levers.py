@@ -19,8 +19,12 @@ def test_quick_rows_have_rates_ratios_and_the_matmul_share():
     assert rows["matmul_1t"]["gflop_per_s"] > 0
     base, fused = rows["baseline"], rows["adamw_fused"]
     assert base["speedup"] == 1.0 and base["frames_per_step"] == 32 and base["batch"] == 32
-    assert 1.0 < base["parameters_m"] < 1.3  # CDiT-M/8 of the recipe
+    from arforcing.assemble import build_model
+    from arforcing.config import load_config
+
+    recipe = build_model(load_config(str(SCRIPT.parents[1] / "configs" / "world" / "recipe.yaml")))
+    assert abs(base["parameters_m"] - sum(p.numel() for p in recipe.parameters()) / 1e6) < 1e-3  # the recipe's model
     for row in (base, fused):
         assert row["ms_per_step"] > 0 and row["frames_per_s"] > 0 and row["timed_steps"] == 2
-        assert row["step_gflop"] > 1 and 0 < row["of_matmul"]
+        assert row["step_gflop"] > 0.1 and 0 < row["of_matmul"]
     assert abs(fused["loss"] - base["loss"]) < 1e-3  # the same training, another AdamW kernel
