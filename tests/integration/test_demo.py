@@ -137,7 +137,7 @@ def test_profile_overrides_and_validation():
     with pytest.raises(ValueError, match="unknown demo profile"):
         get_profile("huge")
     full = get_profile("full")
-    core = {"parallel", "ar_L8", "ar_L8_sampler", "next_frame"}
+    core = {"parallel", "ar_L8", "ar_L8_sampler", "nwm_offsets"}
     assert {a.name for a in full.arms_for_seed(0)} > {a.name for a in full.arms_for_seed(1)} == core
 
 
@@ -169,7 +169,8 @@ def test_run_configs_match_forward_passes():
                   train_envs=["world_office"], init_path="/runs/pretrain_s1")
     pre = run_config(p, arm=None, **common)
     assert (pre.objective.name, pre.init.kind, pre.train.max_steps) == ("parallel", "scratch", p.train.pretrain_steps)
-    assert (pre.data.goals_per_obs, pre.data.min_goal, pre.data.max_goal) == (4, -16, 16)  # NWM-style
+    # next-frame targets, 32 distinct contexts per step (NWM's multi-offset mix does not follow actions here)
+    assert (pre.data.goals_per_obs, pre.data.min_goal, pre.data.max_goal, pre.train.batch_size) == (1, 1, 1, 32)
     assert pre.optim.grad_clip == 2.5 and pre.model.input_size == 32 and pre.model.in_channels == 3
     frames = p.train.batch_size * p.train.goals_per_obs
     budget = frames * p.train.fork_steps
@@ -194,9 +195,9 @@ def test_run_configs_match_forward_passes():
     assert sampler.train.max_steps < p.train.fork_steps / 2  # it pays for its extra forwards in steps
     noisy = run_config(p, arm=p.arm("ar_L8_ctxnoise"), **common)
     assert noisy.model.context_noise_embed and 0 < p.arm("ar_L8_ctxnoise").eval_context_noise_t <= 100
-    nf = run_config(p, arm=p.arm("next_frame"), **common)
-    assert (nf.objective.name, nf.data.goals_per_obs, nf.data.min_goal, nf.data.max_goal) == ("parallel", 1, 1, 1)
-    assert nf.train.batch_size == frames
+    nwm = run_config(p, arm=p.arm("nwm_offsets"), **common)
+    assert (nwm.objective.name, nwm.data.goals_per_obs, nwm.data.min_goal, nwm.data.max_goal) == ("parallel", 4, -16, 16)
+    assert nwm.train.batch_size == frames // 4  # NWM's 4 goals per context at the same 32 frames per step
 
 
 def test_run_dir_pins_the_profile(tmp_path):
