@@ -358,7 +358,7 @@ class Demo:
         out: dict = {}
         for name, seed, arm in self.run_names():
             key = arm.name if arm is not None else "pretrained"
-            entry = out.setdefault(key, {"label": arm.label if arm else "parallel pretraining (fork point)",
+            entry = out.setdefault(key, {"label": arm.label if arm else "pretraining (fork point)",
                                          "spec": profile_dict(arm) if arm else None, "runs": {}})
             entry["runs"][f"s{seed}"] = trained[name]
         forked = [r for n, _, a in self.run_names() if a is not None and a.init == "pretrain"

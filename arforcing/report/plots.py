@@ -35,10 +35,18 @@ class Series:
 
 
 def _png(fig) -> bytes:
+    """The figure as a palette PNG: line plots need few colours, and a 128-colour palette keeps a
+    report's dozens of plots small (about a third of the size of the RGBA PNG matplotlib writes)."""
+    from PIL import Image
+
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight", facecolor="white")
     plt.close(fig)
-    return buf.getvalue()
+    buf.seek(0)
+    img = Image.open(buf).convert("RGB").quantize(colors=128, method=Image.Quantize.MEDIANCUT)
+    out = io.BytesIO()
+    img.save(out, format="PNG", optimize=True)
+    return out.getvalue()
 
 
 def metric_plot(series: Sequence[Series], ylabel: str, title: str, *, higher_is_better: bool,
