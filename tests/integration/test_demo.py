@@ -266,8 +266,17 @@ def test_mini_demo_end_to_end_and_resume(tmp_path, capsys):
     assert "ar_L2 s0 − parallel s0" in page  # per-run pairs: each arm vs its seed's parallel run
     # the image log of the AR Forcing run (the context it fed back), not of the parallel ones (nothing to show)
     assert 'id="training-images"' in page and "ar_L2_s0 (training)" in page and "parallel_s0 (training)" not in page
-    assert set(s["visual"]) == {"parallel", "ar_L2"}
+    assert set(s["visual"]) == {"pretrained", "parallel", "ar_L2"}  # the fork point is evaluated too
     envs = set(s["environments"])
+    # every model's action response (counterfactual rollouts), pooled, with the world's reference and the gate
+    following = s["action_following"]["groups"]["world_office"]["rollout_4fps"]
+    assert set(following["arms"]) == {"pretrained", "parallel", "ar_L2"} and following["world"] is not None
+    for entry in following["arms"].values():
+        rows = entry["response"]["mirrored"]["response_all"]
+        assert [r["horizon_s"] for r in rows] == [1.0, 2.0] and all(math.isfinite(r["mean"]) for r in rows)
+        assert isinstance(entry["gate"]["passes"], bool) and len(entry["gate"]["checks"]) == 5
+    assert all(r["mean"] > 5 for r in following["world"]["mirrored"]["response_all"])
+    assert "Action following" in page
     assert envs == {"world_office", "world_heldout"}
     n_checked = 0
     for arm, per_env in s["visual"].items():
@@ -285,7 +294,7 @@ def test_mini_demo_end_to_end_and_resume(tmp_path, capsys):
                         if metric in ("psnr", "ssim"):
                             assert r["ci_low"] <= r["mean"] <= r["ci_high"]
                             n_checked += 1
-    assert n_checked == 2 * 2 * 2 * 2 * 2  # arms x envs x modes x metrics x horizons
+    assert n_checked == 3 * 2 * 2 * 2 * 2  # models x envs x modes x metrics x horizons
     # baselines everywhere; the held-out mean frame is the training environment's
     assert set(s["baselines"]["copy_last"]) == envs
     assert set(s["baselines"]["mean_frame"]) == envs
@@ -294,7 +303,7 @@ def test_mini_demo_end_to_end_and_resume(tmp_path, capsys):
     diff = s["differences"]["ar_L2-parallel"]["world_heldout"]["rollout_4fps"]["psnr"]
     assert [r["horizon_s"] for r in diff] == [1.0, 2.0]
     assert all(isinstance(r["excludes_zero"], bool) and r["ci_low"] <= r["mean"] <= r["ci_high"] for r in diff)
-    assert set(s["planning"]) == {"parallel", "ar_L2"} and set(s["closed_loop"]) == {"parallel", "ar_L2"}
+    assert set(s["planning"]) >= {"parallel", "ar_L2"} and set(s["closed_loop"]) >= {"parallel", "ar_L2"}
     # matched compute: the same model forwards in all, the same supervised frames per step
     runs = {a: s["arms"][a]["runs"]["s0"] for a in ("parallel", "ar_L2")}
     assert runs["parallel"]["optimizer_steps"] == runs["ar_L2"]["optimizer_steps"] == 6
