@@ -434,8 +434,9 @@ def _validate(cfg: Config) -> None:
         if value < 1:
             raise ConfigError(f"{key} = {value}: expected a positive integer")
     o = cfg.optim
-    for key, value, lowest in (("optim.lr", o.lr, 0.0), ("optim.eps", o.eps, 0.0)):
-        if not lowest < value < float("inf"):  # also false for NaN
+    for key, value in (("optim.lr", o.lr), ("optim.eps", o.eps), ("model.action_scale", cfg.model.action_scale),
+                       ("model.time_scale", cfg.model.time_scale)):
+        if not 0.0 < value < float("inf"):  # also false for NaN
             raise ConfigError(f"{key} = {value}: expected a finite number > 0")
     for key, value in (("optim.weight_decay", o.weight_decay), ("optim.grad_clip", o.grad_clip)):
         if not 0 <= value < float("inf"):
@@ -448,10 +449,6 @@ def _validate(cfg: Config) -> None:
         raise ConfigError(f"data.next_frame_share = {cfg.data.next_frame_share}: expected a share in [0, 1]")
     if not 0.0 <= cfg.model.action_dropout < 1.0:
         raise ConfigError(f"model.action_dropout = {cfg.model.action_dropout}: expected a probability in [0, 1)")
-    if not 0.0 < cfg.model.time_scale < float("inf"):
-        raise ConfigError(f"model.time_scale = {cfg.model.time_scale}: expected a finite number > 0")
-    if not 0.0 < cfg.model.action_scale < float("inf"):
-        raise ConfigError(f"model.action_scale = {cfg.model.action_scale}: expected a finite number > 0")
     if len(cfg.optim.betas) != 2:
         raise ConfigError(f"optim.betas = {cfg.optim.betas}: expected two values")
     for i, beta in enumerate(cfg.optim.betas):

@@ -85,6 +85,10 @@ def test_base_chain_and_roundtrip(tmp_path):
      r"len_traj_pred_choices contains 8"),
     ("objective:\n  name: ar_forcing\n  context_noise_max_t: 10\n", r"model.context_noise_embed"),
     ("init:\n  kind: nwm\n", r"init.path"),
+    ("data:\n  next_frame_share: 1.5\n", r"data.next_frame_share = 1.5: expected a share in \[0, 1\]"),
+    ("model:\n  action_scale: 0.0\n", r"model.action_scale = 0.0: expected a finite number > 0"),
+    ("model:\n  time_scale: .nan\n", r"model.time_scale = nan: expected a finite number > 0"),
+    ("model:\n  action_dropout: 1.0\n", r"model.action_dropout = 1.0: expected a probability in \[0, 1\)"),
 ])
 def test_bad_files_name_the_field(tmp_path, text, needle):
     f = write(tmp_path / "bad.yaml", text)
