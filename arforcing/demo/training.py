@@ -11,7 +11,9 @@ Matched compute counts every model forward, as the objective declares it
   - an arm whose schedule spends extra no-grad forwards gets proportionally fewer optimizer steps,
     so that every arm does the same number of forwards in all:
         steps = round(fork_steps x F / forwards per step).
-CPU-seconds are recorded beside the counts (the stage timing of summary.json).
+Every run's learning-rate warm-up is the same fraction of its own steps (train.warmup_steps /
+train.fork_steps for a fork). CPU-seconds are recorded beside the counts (the stage timing of
+summary.json).
 """
 
 from __future__ import annotations
@@ -94,6 +96,10 @@ def run_config(p: DemoProfile, *, arm: ArmSpec | None, seed: int, root: Path, la
     base_steps = t.fork_steps + (t.pretrain_steps if arm.init == "scratch" else 0)
     steps = max(1, round(base_steps * frames / forward_passes(cfg).total))
     cfg.train.max_steps = steps
+    # the warm-up is the same fraction of every run's own steps (warmup_steps / fork_steps, or of
+    # pretrain + fork steps from scratch): an arm that pays for extra forwards with fewer steps does
+    # not spend a larger share of them warming up
+    cfg.optim.warmup_steps = round(t.warmup_steps * steps / base_steps)
     cfg.checkpoint.every = min(t.checkpoint_every, steps)
     cfg.init.kind, cfg.init.path = ("ours", init_path) if arm.init == "pretrain" else ("scratch", "")
     validate(cfg, source)

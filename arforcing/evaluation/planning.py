@@ -321,11 +321,12 @@ def planning_model(checkpoint: str, *, which: str = "ema", device: str = "cpu", 
                    tokenizer_path: str | None = None, image_size: int | None = None,
                    clip_denoised: bool = False, compile: bool = False, bf16: bool = False) -> PlanningModel:
     """Load a checkpoint (`evaluation.world_model.load_world_model`) as a `PlanningModel`.
-    clip_denoised: clip x̂0 to [-1, 1] while sampling (off = NWM's behaviour); compile: torch.compile
+    clip_denoised: clip x̂0 to [-1, 1] while sampling, where the latents live there (off = NWM's
+    behaviour; `world_model.clip_applies`); compile: torch.compile
     the model (`rollout.compile_for_sampling`); bf16: CUDA bf16 autocast (`cem.rollout_predictor`);
     update: how generated frames enter the context (`arforcing.context.ContextUpdate`)."""
     from arforcing.context import ContextUpdate
-    from arforcing.evaluation.world_model import CheckpointPredictor, load_world_model
+    from arforcing.evaluation.world_model import CheckpointPredictor, clip_applies, load_world_model
     from arforcing.planning.cem import rollout_predictor
     from arforcing.rollout import compile_for_sampling
 
@@ -339,6 +340,7 @@ def planning_model(checkpoint: str, *, which: str = "ema", device: str = "cpu", 
     identity = CheckpointPredictor(wm, sampler=sampler, steps=steps, update=update,
                                    checkpoint=checkpoint, device=device, clip_denoised=clip_denoised).identity()
     predict = rollout_predictor(wm.model, wm.diffusion, sampler=sampler, steps=steps, update=update,
-                                tokenizer=wm.tokenizer, clip_denoised=clip_denoised, bf16=bf16)
+                                tokenizer=wm.tokenizer, clip_denoised=clip_applies(wm.tokenizer, clip_denoised),
+                                bf16=bf16)
     latent = (m.in_channels, m.input_size, m.input_size)
     return PlanningModel(predict, wm.tokenizer, wm.image_size, wm.context_size, latent, torch.device(device), identity)

@@ -127,11 +127,18 @@ def load_world_model(path: str | Path, *, which: str = "ema", device: str | torc
     return WorldModel(model, build_diffusion(cfg), tok, cfg, weights, sha, source.kind)
 
 
+def clip_applies(tokenizer, requested: bool) -> bool:
+    """Whether x̂0 is clipped to [-1, 1]: only where it is requested and the latents live there."""
+    return bool(requested) and bool(getattr(tokenizer, "bounded_latents", False))
+
+
 class CheckpointPredictor:
     """`Predictor` over a `WorldModel`: encode context images, sample latents, decode to images.
 
     clip_denoised: clip every x̂0 to [-1, 1] while sampling (off = NWM's evaluation; a cheap guard
-    for pixel-space x0 models).
+    for pixel-space x0 models). It applies only where the latents live in [-1, 1] (a pixel
+    tokenizer, `Tokenizer.bounded_latents`); for a learned latent it is ignored (the decoded image
+    is clamped to [-1, 1] in every case), and `identity()` records what applied.
     """
 
     def __init__(self, wm: WorldModel, *, sampler: str = "ddim", steps: int | str | None = 10,
@@ -144,7 +151,8 @@ class CheckpointPredictor:
             from arforcing.models.guidance import ActionGuidance
 
             self.model = ActionGuidance(wm.model, self.action_guidance)
-        self.clip_denoised = clip_denoised
+        self.clip_requested = bool(clip_denoised)
+        self.clip_denoised = clip_applies(wm.tokenizer, clip_denoised)
         self.checkpoint = str(checkpoint) if checkpoint is not None else str(wm.weights_file.parent)
         self.device = torch.device(device)
         self.image_size, self.context_size, self.len_traj_pred = wm.image_size, wm.context_size, wm.len_traj_pred
@@ -160,7 +168,7 @@ class CheckpointPredictor:
             "sampler": self.sampler, "steps": self.steps, "action_guidance": self.action_guidance,
             "sampler_timesteps": sampler_timesteps(self.wm.diffusion, self.steps),
             "pixel_roundtrip": self.update.pixel_roundtrip, "context_noise_t": self.update.noise_t,
-            "clip_denoised": self.clip_denoised,
+            "clip_denoised": self.clip_denoised, "clip_requested": self.clip_requested,
         }
 
     def _encode(self, x_cond: torch.Tensor, generators: list[torch.Generator]) -> torch.Tensor:

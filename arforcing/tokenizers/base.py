@@ -28,6 +28,9 @@ class Tokenizer(ABC):
     """
 
     name: str = "tokenizer"
+    # latents are images in [-1, 1] (pixel space), so clipping a sampled x0 to [-1, 1] is clipping the
+    # image; a learned latent is unbounded (unit variance), and clipping it would cut real values
+    bounded_latents: bool = False
 
     def __init__(self, device: str | torch.device = "cpu", batch_size: int = 64):
         if batch_size < 1:

@@ -19,6 +19,7 @@ class PixelTokenizer(Tokenizer):
     """
 
     name = "pixel"
+    bounded_latents = True
 
     def __init__(self, resolution: int | None = None, device: str | torch.device = "cpu", batch_size: int = 256):
         super().__init__(device=device, batch_size=batch_size)

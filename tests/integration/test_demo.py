@@ -184,6 +184,9 @@ def test_run_configs_match_forward_passes():
             continue
         assert (cfg.init.kind, cfg.init.path) == ("ours", "/runs/pretrain_s1")
         assert abs(fp.total * cfg.train.max_steps - budget) <= fp.total / 2, arm.name  # forwards matched
+        # the warm-up is the same share of every arm's own steps
+        share = p.train.warmup_steps / p.train.fork_steps
+        assert abs(cfg.optim.warmup_steps - share * cfg.train.max_steps) <= 0.5, arm.name
     ar = run_config(p, arm=p.arm("ar_L8"), **common)
     assert (ar.objective.name, ar.train.batch_size, ar.train.max_steps) == ("ar_forcing", frames // 8, p.train.fork_steps)
     capped = forward_passes(run_config(p, arm=p.arm("ar_L8_capped"), **common))
@@ -193,6 +196,7 @@ def test_run_configs_match_forward_passes():
     assert sampler.objective.sampler_chain == p.eval.steps and sampler.objective.sampler_clip and p.eval.clip_denoised
     assert forward_passes(sampler).no_grad == (frames // 8) * 7 * 2
     assert sampler.train.max_steps < p.train.fork_steps / 2  # it pays for its extra forwards in steps
+    assert sampler.optim.warmup_steps < p.train.warmup_steps / 2  # and warms up for as small a share of them
     noisy = run_config(p, arm=p.arm("ar_L8_ctxnoise"), **common)
     assert noisy.model.context_noise_embed and 0 < p.arm("ar_L8_ctxnoise").eval_context_noise_t <= 100
     nwm = run_config(p, arm=p.arm("nwm_offsets"), **common)

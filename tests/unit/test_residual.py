@@ -332,3 +332,25 @@ def test_eval_clis_have_clip_denoised_flag():
     for sub in ("visual", "plan", "closed-loop"):
         assert parser.parse_args(["eval", sub, *common]).clip_denoised is False
         assert parser.parse_args(["eval", sub, *common, "--clip-denoised"]).clip_denoised is True
+
+
+def test_x0_is_clipped_only_where_the_latents_live_in_unit_range():
+    from arforcing.config import apply_overrides
+    from arforcing.evaluation.world_model import clip_applies
+    from arforcing.tokenizers.pixel import PixelTokenizer
+
+    class Unbounded:  # a learned latent: unit variance, no bounds
+        bounded_latents = False
+
+    assert clip_applies(PixelTokenizer(), True) and not clip_applies(PixelTokenizer(), False)
+    assert not clip_applies(Unbounded(), True)
+    from arforcing.tokenizers.learned_vae import LearnedVAETokenizer
+    from arforcing.tokenizers.sd_vae import SDVAETokenizer
+
+    assert not LearnedVAETokenizer.bounded_latents and not SDVAETokenizer.bounded_latents
+    cfg = load_config("configs/world/recipe.yaml")
+    ar = ["objective.name=ar_forcing", "objective.context_source=sampler", "objective.sampler_chain=trailing2",
+          "objective.sampler_clip=true"]
+    apply_overrides(cfg, ar)  # pixels: clipping is clipping the image
+    with pytest.raises(ConfigError, match="sampler_clip clips x̂0 to \\[-1, 1\\], where only pixel latents live"):
+        apply_overrides(load_config("configs/world/recipe.yaml"), ar + ["data.tokenizer=learned-vae"])

@@ -67,6 +67,9 @@ class ARForcingConfig(ObjectiveConfig):
             )
         if self.context_source == "sampler":
             checked_chain(self, "sampler_chain", cfg.diffusion.diffusion_steps)
+        if self.sampler_clip and cfg.data.tokenizer != "pixel":
+            raise ConfigError(f"objective.sampler_clip clips x̂0 to [-1, 1], where only pixel latents live; "
+                              f"data.tokenizer = {cfg.data.tokenizer!r} has unbounded latents (leave it false)")
 
 
 @register_objective
