@@ -137,7 +137,7 @@ def test_profile_overrides_and_validation():
     with pytest.raises(ValueError, match="unknown demo profile"):
         get_profile("huge")
     full = get_profile("full")
-    core = {"parallel", "ar_L8", "ar_L8_sampler", "nwm_offsets"}
+    core = {"parallel", "ar_L8", "ar_L8_sampler", "ar_L8_gt_context", "nwm_offsets"}
     assert {a.name for a in full.arms_for_seed(0)} > {a.name for a in full.arms_for_seed(1)} == core
 
 
@@ -199,6 +199,9 @@ def test_run_configs_match_forward_passes():
     assert sampler.optim.warmup_steps < p.train.warmup_steps / 2  # and warms up for as small a share of them
     noisy = run_config(p, arm=p.arm("ar_L8_ctxnoise"), **common)
     assert noisy.model.context_noise_embed and 0 < p.arm("ar_L8_ctxnoise").eval_context_noise_t <= 100
+    control = run_config(p, arm=p.arm("ar_L8_gt_context"), **common)
+    assert (control.objective.context_source, control.train.batch_size, control.train.max_steps) == \
+        ("ground_truth", ar.train.batch_size, ar.train.max_steps)  # the same windows, steps and forwards
     nwm = run_config(p, arm=p.arm("nwm_offsets"), **common)
     assert (nwm.objective.name, nwm.data.goals_per_obs, nwm.data.min_goal, nwm.data.max_goal) == ("parallel", 4, -16, 16)
     assert nwm.train.batch_size == frames // 4  # NWM's 4 goals per context at the same 32 frames per step

@@ -15,6 +15,11 @@ arms:  # after quick's parallel and ar_L8
     overrides: [objective.name=ar_forcing, objective.len_traj_pred=8, objective.context_source=sampler,
                 objective.sampler_chain=trailing2, objective.sampler_clip=true]
     label: AR Forcing L=8, sampler context
+  ar_L8_gt_context:
+    # the exposure-bias control: AR Forcing's windows, targets, steps and forwards, with the true frames as
+    # context (teacher forcing on the same windows); AR Forcing minus this arm is the paper's mechanism
+    overrides: [objective.name=ar_forcing, objective.len_traj_pred=8, objective.context_source=ground_truth]
+    label: AR Forcing L=8 windows, ground-truth context (control)
   nwm_offsets:
     # NWM's own parallel supervision continued from the next-frame base: 4 goals per context at offsets in
     # [-16, 16] frames (NWM's +-64 scaled to the world's 100-frame trajectories), rel_t = offset / 128
