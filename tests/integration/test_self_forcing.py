@@ -481,3 +481,14 @@ def test_image_log_puts_the_generator_frame_next_to_the_teacher_and_critic_x0(pr
                        "target": L}
     img = np.asarray(Image.open(tmp_path / "images" / "step_0000002.png"))
     assert img.shape[0] == 4 * (S + GAP)
+
+
+def test_teacher_and_critic_start_from_the_pretrained_ema(tmp_path):
+    """A run with distinct model and EMA weights: G starts from the model, the teacher and critic from the EMA."""
+    path = tmp_path / "with_ema"
+    save_model(path, make_model(0), ema=make_model(2))
+    cfg = sf_config(path, steps=1)
+    _, objective = setup_objective(cfg)
+    ema = load_file(str(path / "ema.safetensors"))
+    assert same(dict(objective.teacher.state_dict()), ema) and same(dict(objective.critic.state_dict()), ema)
+    assert not same(dict(objective.teacher.state_dict()), load_file(str(path / "model.safetensors")))

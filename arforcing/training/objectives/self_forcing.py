@@ -124,12 +124,15 @@ class SelfForcingObjective(Objective):
         if state is None:
             raise ConfigError("objective.name = self_forcing needs pretrained weights for its teacher and critic: "
                               "set init.kind = ours or nwm and init.path (init.kind = scratch gives none)")
-        pretrained = state["model"]  # the weights G starts from: critic == teacher at step 0
+        # the teacher and the critic start from the pretrained run's EMA weights (the model it is
+        # evaluated with; the reference recipe's teacher is the EMA too): critic == teacher at step 0
+        pretrained = state["ema"]
         if self.cfg.teacher_init:
             from arforcing.assemble import open_weights
             from arforcing.models.checkpoint import read_weights
 
-            pretrained = read_weights(open_weights(self.cfg.teacher_init).model)  # digest verified
+            source = open_weights(self.cfg.teacher_init)
+            pretrained = read_weights(source.ema if source.ema is not None else source.model)  # digest verified
         self.teacher = copy_with_weights(model, pretrained, device).eval().requires_grad_(False)
         self.critic = copy_with_weights(model, pretrained, device).train()
         self.critic_optimizer = torch.optim.AdamW(
