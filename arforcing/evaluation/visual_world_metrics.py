@@ -2,6 +2,7 @@
 
 For every stream (the model and each baseline) and horizon step s, a batch stores:
     metric/<stream>/idm_action_error (B, G, H)  IDM error on the pair (frame s-1, frame s) vs the commanded action
+    metric/<stream>/idm_action_error_cond       the same on (true frame s-1, the stream's frame s)
     metric/model/idm_action_floor    (B, 1, H)  the same on the true frames: the IDM's own error
     idmfeat/gt (B, H, D), idmfeat/model (B, G, H, D), idmfeat/context (B, D)   encoder features
 so the per-sample errors are aggregated like every per-image metric (bootstrap CIs, paired
@@ -19,7 +20,9 @@ import torch
 
 from arforcing.data.images import load_frames
 from arforcing.metrics import WORLD_METRICS
-from arforcing.metrics.world_metrics import ACTION_ERROR, ACTION_FLOOR, SET_METRICS, load_world_metrics, set_distances
+from arforcing.metrics.world_metrics import (
+    ACTION_ERROR, ACTION_ERROR_COND, ACTION_FLOOR, SET_METRICS, load_world_metrics, set_distances,
+)
 
 MODEL = "model"
 
@@ -87,11 +90,13 @@ class RolloutWorldMetrics:
         true_prev = load_frames(files, builder.image_size).unflatten(0, (b, h))
         true, last = batch.targets[:, None], batch.x_cond[:, -1]
         out = {f"metric/{MODEL}/{ACTION_ERROR}": self._errors(prev, pred, actions),
+               f"metric/{MODEL}/{ACTION_ERROR_COND}": self._errors(true_prev[:, None].expand_as(pred), pred, actions),
                f"metric/{MODEL}/{ACTION_FLOOR}": self._errors(true_prev[:, None], true, actions)}
         still = {"copy_last": last, "mean_frame": mean_frame}
         for name in baselines:
             frames = still[name].expand(b, *still[name].shape[-3:])[:, None, None].expand(b, 1, h, -1, -1, -1)
             out[f"metric/{name}/{ACTION_ERROR}"] = self._errors(frames, frames, actions)
+            out[f"metric/{name}/{ACTION_ERROR_COND}"] = self._errors(true_prev[:, None], frames, actions)
         out["idmfeat/gt"] = self.wm.features(batch.targets.flatten(0, 1)).reshape(b, h, -1)
         out["idmfeat/model"] = self.wm.features(pred.flatten(0, 2)).reshape(b, pred.shape[1], h, -1)
         out["idmfeat/context"] = self.wm.features(last)

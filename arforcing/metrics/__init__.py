@@ -55,6 +55,7 @@ SUITE_METRICS = tuple(METRICS)
 WORLD_METRICS: dict[str, MetricInfo] = {
     "idm_action_error": MetricInfo(False, True, "IDM action error (training-action std)"),
     "idm_action_floor": MetricInfo(False, True, "IDM action error on the true future (floor)"),
+    "idm_action_error_cond": MetricInfo(False, True, "IDM action error on (true frame s-1, generated frame s)"),
     "idm_fd": MetricInfo(False, False, "Frechet distance (IDM features)"),
     "idm_kid": MetricInfo(False, False, "kernel distance, unbiased (IDM features)"),
     "idm_fd_ctx": MetricInfo(False, False, "Frechet distance of (context, frame) (IDM features)"),

@@ -55,6 +55,9 @@ from arforcing.utils.io import atomic_path, atomic_write_json
 FORMAT = "arforcing.world-metrics/1"
 WEIGHTS_FILE, META_FILE = "world_metrics.safetensors", "world_metrics.json"
 ACTION_ERROR, ACTION_FLOOR = "idm_action_error", "idm_action_floor"
+# the same on (true frame s-1, generated frame s): does one generated step show the commanded motion from
+# where the robot really was, without the rollout's earlier errors in the pair
+ACTION_ERROR_COND = "idm_action_error_cond"
 SET_METRICS = ("idm_fd", "idm_kid", "idm_fd_ctx")
 _CHUNK = 256  # frames per forward pass when scoring
 
@@ -199,10 +202,13 @@ class WorldMetrics:
         steps = list(steps or range(1, n + 1))
         acts = torch.as_tensor(np.asarray(actions), dtype=torch.float64)
         ctx = self.features(context_last)
-        out: dict[str, list[float]] = {name: [] for name in (ACTION_ERROR, ACTION_FLOOR, *SET_METRICS)}
+        out: dict[str, list[float]] = {name: [] for name in (ACTION_ERROR, ACTION_ERROR_COND, ACTION_FLOOR,
+                                                             *SET_METRICS)}
         for s in steps:
-            for name, frames in ((ACTION_ERROR, generated), (ACTION_FLOOR, true)):
-                prev = context_last if s == 1 else frames[:, s - 2]
+            # (previous frame, frame): generated after generated, generated after true, true after true
+            for name, before, frames in ((ACTION_ERROR, generated, generated), (ACTION_ERROR_COND, true, generated),
+                                         (ACTION_FLOOR, true, true)):
+                prev = context_last if s == 1 else before[:, s - 2]
                 out[name].append(float(self.action_error(prev, frames[:, s - 1], acts[:, s - 1], spec).mean()))
             dist = set_distances(self.features(true[:, s - 1]), ctx, self.features(generated[:, s - 1]), ctx)
             for name in SET_METRICS:
@@ -344,5 +350,5 @@ def load_world_metrics(path, expected_digest: str | None = None) -> WorldMetrics
     return WorldMetrics(net, stats, meta, path)
 
 
-__all__ = ["ACTION_ERROR", "ACTION_FLOOR", "SET_METRICS", "WorldMetrics", "WorldMismatchError", "load_world_metrics",
+__all__ = ["ACTION_ERROR", "ACTION_ERROR_COND", "ACTION_FLOOR", "SET_METRICS", "WorldMetrics", "WorldMismatchError", "load_world_metrics",
            "set_distances", "train_world_metrics", "world_digest"]

@@ -17,7 +17,8 @@ from arforcing.report.fragments import esc as _esc
 from arforcing.report.plots import Series, metric_plot
 
 # the pixel and learned metrics, then the world-trained ones that do not reward blur
-_SUMMARY_METRICS = ("psnr", "ssim", "lpips", "dreamsim", "fid", "idm_action_error", "idm_action_floor", "idm_fd",
+_SUMMARY_METRICS = ("psnr", "ssim", "lpips", "dreamsim", "fid", "idm_action_error", "idm_action_error_cond",
+                    "idm_action_floor", "idm_fd",
                     "idm_kid", "idm_fd_ctx")
 
 

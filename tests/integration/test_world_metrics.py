@@ -124,8 +124,10 @@ def test_score_rollouts_gives_every_metric_per_step_with_the_truth_at_the_floor(
     exact = wm.score_rollouts(true, true, last, actions, spec)
     frozen = wm.score_rollouts(last[:, None].expand_as(true), true, last, actions, spec, steps=[2, 4])
     assert set(exact) == set(WORLD_METRICS) and all(len(v) == 4 for v in exact.values())
-    assert exact["idm_action_error"] == exact["idm_action_floor"]
+    assert exact["idm_action_error"] == exact["idm_action_floor"] == exact["idm_action_error_cond"]
     assert max(exact["idm_fd"]) == pytest.approx(0, abs=1e-6)
+    # a frozen rollout seen after the true previous frame: the pair shows motion backwards, not the commanded one
+    assert all(a > 2 * f for a, f in zip(frozen["idm_action_error_cond"], frozen["idm_action_floor"]))
     assert len(frozen["idm_fd_ctx"]) == 2
     assert all(a > 2 * f for a, f in zip(frozen["idm_action_error"], frozen["idm_action_floor"]))
     assert all(d > 1.0 for d in frozen["idm_fd_ctx"])
@@ -177,7 +179,8 @@ def test_a_metric_model_is_refused_on_another_world(world, metric_dir, tmp_path)
 def test_world_metric_names_are_not_suite_metrics():
     with pytest.raises(ValueError, match="--world-metrics"):
         parse_metric_names("psnr,idm_fd")
-    assert set(WORLD_METRICS) == {"idm_action_error", "idm_action_floor", "idm_fd", "idm_kid", "idm_fd_ctx"}
+    assert set(WORLD_METRICS) == {"idm_action_error", "idm_action_error_cond", "idm_action_floor", "idm_fd", "idm_kid",
+                                  "idm_fd_ctx"}
 
 
 # --------------------------------------------------------------------------- in the visual evaluation
