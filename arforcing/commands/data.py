@@ -27,8 +27,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="count bad trajectories / index entries as skipped instead of failing")
     check.add_argument("--no-decode", action="store_true", help="do not decode every JPEG (faster, misses corrupt files)")
     check.add_argument("--workers", type=int, default=min(8, os.cpu_count() or 1), help="threads for JPEG decoding")
-    check.add_argument("--image-size", type=int, default=224,
-                       help="the tokenizer's input side in pixels; smaller frames get a warning (default 224, NWM's SD-VAE)")
+    check.add_argument("--image-size", type=int, default=None,
+                       help="the tokenizer's input side in pixels; smaller frames get a warning (default 224, NWM's "
+                            "SD-VAE; for an embedded world, whose frames are rendered for its own tokenizer, only when "
+                            "given)")
     check.set_defaults(func=_check)
 
     split = sub.add_parser("split", help="write reproducible train/test splits")

@@ -119,7 +119,9 @@ class CheckReport:
             lines.append(f"eval index {kind}: {n} entries, {bad} bad")
         if self.resolutions:
             sizes = ", ".join(f"{w}x{h} ({n} traj)" for (w, h), n in sorted(self.resolutions.items()))
-            lines.append(f"frame resolution: {sizes}; the tokenizer's input is {self.image_size}x{self.image_size}")
+            against = (f"the tokenizer's input is {self.image_size}x{self.image_size}" if self.image_size else
+                       "an embedded world, rendered for its own tokenizer (--image-size N checks against one)")
+            lines.append(f"frame resolution: {sizes}; {against}")
         if self.median_step is not None:
             spacing = f"{self.spec.metric_waypoint_spacing:g} m" if self.spec else "unknown (dataset not registered)"
             ratio = f" (median/spacing = {self.median_step / self.spec.metric_waypoint_spacing:.2f})" if self.spec else ""
@@ -257,16 +259,20 @@ def check_dataset(
     decode: bool = True,
     workers: int = 0,
     progress: Callable[[Iterable], Iterable] | None = None,
-    image_size: int = NWM_IMAGE_SIZE,
+    image_size: int | None = None,
 ) -> CheckReport:
     """Validate one dataset and return a `CheckReport` listing every problem found.
 
     A usable sample needs `context_size` frames up to the current one and `horizon` frames after
     it, so a trajectory of T frames gives max(0, T - context_size - horizon + 1) samples.
     `decode=False` skips decoding every JPEG (much faster; corrupt files are then not detected).
-    `image_size` is the tokenizer's input side (224 for the SD-VAE at NWM's setting): frames that
-    would have to be upsampled to it get a warning.
+    `image_size` is the tokenizer's input side: frames that would have to be upsampled to it get a
+    warning. None: 224 (the SD-VAE at NWM's setting), except for an environment of the embedded world
+    (listed in ROOT/world/manifest.json), whose frames are rendered at the size its own tokenizer
+    uses: no resolution warning unless a size is given.
     """
+    if image_size is None:
+        image_size = 0 if _embedded_world(root, dataset) else NWM_IMAGE_SIZE
     if context_size < 1 or horizon < 0:
         raise ValueError(f"context_size must be >= 1 and horizon >= 0, got {context_size}, {horizon}")
     problems: list[Problem] = []
@@ -340,7 +346,8 @@ def check_dataset(
         if pool:
             pool.shutdown()
     report.good_trajectories = len(lengths)
-    problems.extend(_resolution_problems(report.resolutions, image_size, paths.data_dir))
+    if image_size:
+        problems.extend(_resolution_problems(report.resolutions, image_size, paths.data_dir))
     if steps:
         all_steps = np.concatenate(steps)
         if all_steps.size:
@@ -437,6 +444,17 @@ def _frame_size(traj_dir: Path) -> tuple[int, int]:
             return img.size
     except OSError:  # reported as corrupt_jpeg when decoding; the size is then unknown
         return (0, 0)
+
+
+def _embedded_world(root, dataset: str) -> bool:
+    """Whether `dataset` is an environment `arforcing world generate` wrote under `root`."""
+    import json
+
+    manifest = Path(root) / "world" / "manifest.json"
+    try:
+        return dataset in json.loads(manifest.read_text(encoding="utf-8")).get("envs", {})
+    except (OSError, ValueError, AttributeError):
+        return False
 
 
 def _resolution_problems(resolutions: dict[tuple[int, int], int], image_size: int, where: Path) -> list[Problem]:

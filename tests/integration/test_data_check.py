@@ -271,3 +271,13 @@ def test_load_split_trajectories(clean, capsys):
     got = load_split_trajectories(p, "train", min_length=11, skip_bad=True)
     assert [t.name for t in got] == ["traj_2"]
     assert "split train: skipped 2 of 3 trajectories" in capsys.readouterr().err
+
+
+def test_an_embedded_world_gets_no_sd_vae_resolution_warning_unless_asked(smoke_world):
+    from arforcing.data.check import check_dataset
+
+    report = check_dataset(smoke_world, "world_office", decode=False)
+    assert not [p for p in report.problems if p.kind == "resolution"]
+    assert "rendered for its own tokenizer" in report.format()
+    asked = check_dataset(smoke_world, "world_office", decode=False, image_size=224)
+    assert [p for p in asked.problems if p.kind == "resolution"]
