@@ -224,6 +224,7 @@ def rollout(
     tokenizer: Any = None,
     return_all: bool = True,
     clip_denoised: bool = False,
+    on_frame: Callable[[int], None] | None = None,
 ) -> torch.Tensor:
     """Generate N frames autoregressively.
 
@@ -236,6 +237,7 @@ def rollout(
     code AR Forcing trains with): as is, through a pixel round trip (needs `tokenizer`), and/or
     noised to `update.noise_t` on `diffusion`'s table and labelled so (a context-noise model; the
     ground-truth context is labelled 0). The returned frames are the sampled latents in every mode.
+    on_frame: called with B after each generated step (a progress bar's update).
     Returns (B, N, C, H, W), or only the last frame (B, C, H, W) with return_all=False.
     """
     _check_common(sampler, eta, x_cond)
@@ -260,6 +262,8 @@ def rollout(
                              residual_frame=window.residual_frame)
         if return_all:
             frames.append(frame)
+        if on_frame is not None:
+            on_frame(b)
         if k + 1 < n:  # the context after the last step is never used
             new, level, clean = update.apply(frame, tokenizer=tokenizer, diffusion=diffusion, generator=gen)
             window = window.push(new, level, clean)

@@ -330,8 +330,18 @@ class _Evaluator:
                   file=sys.stderr)
         from tqdm import tqdm
 
-        bar = tqdm(total=len(self.obs), initial=len(self.obs) - len(todo), unit="obs", disable=not (self.progress and shard.is_main),
+        show = self.progress and shard.is_main
+        # a predictor that reports its rollout steps moves the bar per generated frame (a batch of
+        # rollouts takes long); otherwise it moves per observation when a batch is done
+        per_frame = show and self.plan.mode == "rollout" and hasattr(self.p, "on_frame")
+        frames_per_obs = self.goals * (self.plan.n_steps + (sum(1 + s for s in self.response.steps[-1:]) * 2
+                                                            if self.response else 0))
+        scale = frames_per_obs if per_frame else 1
+        bar = tqdm(total=len(self.obs) * scale, initial=(len(self.obs) - len(todo)) * scale,
+                   unit="frame" if per_frame else "obs", disable=not show,
                    desc=f"eval {self.cfg.dataset} {self.plan.name}", file=sys.stderr)
+        if per_frame:
+            self.p.on_frame = bar.update
         # batches are numbered over `todo`: every rank must have read the same finished observations
         # before any rank writes a shard
         shard.barrier()
@@ -340,9 +350,12 @@ class _Evaluator:
                 if not shard.owns(k):
                     continue
                 chunk = todo[k * bs : (k + 1) * bs]
+                done = bar.n
                 self._run_batch(self.builder.build(chunk), video_uids)
-                bar.update(len(chunk))
+                bar.update(done + len(chunk) * scale - bar.n)  # exact at each batch's end (videos run extra frames)
         bar.close()
+        if per_frame:
+            self.p.on_frame = None
         shard.barrier()  # all shards are on disk; every rank merges them, rank 0 writes the JSON
         if shard.active:
             self.store.reload()

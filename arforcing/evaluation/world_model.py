@@ -151,6 +151,7 @@ class CheckpointPredictor:
             from arforcing.models.guidance import ActionGuidance
 
             self.model = ActionGuidance(wm.model, self.action_guidance)
+        self.on_frame = None  # called with the batch size after each rollout step (the evaluation's progress)
         self.clip_requested = bool(clip_denoised)
         self.clip_denoised = clip_applies(wm.tokenizer, clip_denoised)
         self.checkpoint = str(checkpoint) if checkpoint is not None else str(wm.weights_file.parent)
@@ -196,7 +197,7 @@ class CheckpointPredictor:
         lat = rollout(self.model, self.wm.diffusion, self._encode(x_cond, generators), actions.to(self.device),
                       float(rel_t.reshape(-1)[0]), sampler=self.sampler, steps=self.steps, generator=generators,
                       update=self.update, tokenizer=self.wm.tokenizer,
-                      clip_denoised=self.clip_denoised)
+                      clip_denoised=self.clip_denoised, on_frame=self.on_frame)
         if keep is not None:
             lat = lat[:, list(keep)]
         b, n = lat.shape[:2]
