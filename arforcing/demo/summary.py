@@ -187,6 +187,37 @@ class _Builder:
                                 "status": "ok", "per_horizon": _with_h(horizons, stat)}
         return results, baselines, diffs, vs_base
 
+    def distances(self) -> dict:
+        """Per group, rollout mode, arm and horizon: the world-metric features pooled over environments and
+        seeds, and the kernel distance of each arm (and of copy-last) beside its real-vs-real floor at the
+        same sample size (`metrics.feature_distance.kid_against_floor`)."""
+        from arforcing.metrics.feature_distance import kid_against_floor
+
+        out: dict = {}
+        for group, envs in self.groups.items():
+            modes = {m for files in self.loaded.values() for (e, m) in files["visual"] if e in envs
+                     and m.startswith("rollout")}
+            for mode in sorted(modes):
+                horizons = self._horizons(group, mode)
+                for arm in self.arms:
+                    real, fake, ctx = [], [], []
+                    for s in self.seeds_of[arm]:
+                        for env in envs:
+                            feats = ((self.loaded[(arm, s)]["visual"].get((env, mode)) or {}).get("features") or {})
+                            if feats.get("idm"):
+                                real.append(np.asarray(feats["idm"]["gt"]))
+                                fake.append(np.asarray(feats["idm"]["model"]))
+                                ctx.append(np.asarray(feats["idm"]["context"]))
+                    if not real or sum(len(r) for r in real) < 4:
+                        continue
+                    r, f, c = np.concatenate(real), np.concatenate(fake), np.concatenate(ctx)
+                    rows = {"model": [], "copy_last": []}
+                    for h, sec in enumerate(horizons):
+                        rows["model"].append({"horizon_s": sec, **kid_against_floor(r[:, h], f[:, h], seed=self.seed)})
+                        rows["copy_last"].append({"horizon_s": sec, **kid_against_floor(r[:, h], c, seed=self.seed)})
+                    out.setdefault(group, {}).setdefault(mode, {})[arm] = rows
+        return out
+
     def _horizons(self, group: str, mode: str) -> list[float] | None:
         for (arm, s), files in self.loaded.items():
             for env in self.groups[group]:
@@ -298,6 +329,9 @@ def build_summary(runs: Sequence[EvalRun], env_groups: dict[str, list[str]], *, 
         "differences": diffs,
         "vs_baselines": vs_base,
         "action_following": following,
+        "distances": {"metric": "idm_kid pooled over environments and seeds, beside the real-vs-real floor at the "
+                                "same n (random half splits; metrics.feature_distance.kid_against_floor)",
+                      "groups": b.distances()},
         "planning": plan,
         "planning_differences": plan_diffs,
         "closed_loop": closed,

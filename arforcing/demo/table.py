@@ -102,6 +102,19 @@ def format_summary(summary: dict, metrics: Sequence[str] = TABLE_METRICS, groups
             if rows:
                 out.append(_format_grid(f"{group} / {mode} / action following: PSNR(true) - PSNR(mirrored) on turning "
                                         "observations (dB; 0 = ignores its action)", entry["horizons_s"], rows))
+    distances = summary.get("distances", {}).get("groups", {})
+    for group in groups:
+        for mode, per_arm in distances.get(group, {}).items():
+            rows = [(arm, [_diff_cell({**r["model_minus_floor"], "excludes_zero": False}) for r in e["model"]])
+                    for arm, e in per_arm.items()]
+            first = next(iter(per_arm.values()))
+            rows.append(("[copy_last]", [_diff_cell({**r["model_minus_floor"], "excludes_zero": False})
+                                         for r in first["copy_last"]]))
+            rows.append(("[floor: real vs real]", [_diff_cell({**r["floor"], "excludes_zero": False})
+                                                   for r in first["model"]]))
+            out.append(_format_grid(f"{group} / {mode} / idm_kid - real-vs-real floor (pooled, n = {first['model'][0]['n']}; "
+                                    "0 = as close as the real frames; interval over half splits)",
+                                    [r["horizon_s"] for r in first["model"]], rows))
     if absent:
         out.append("absent metrics (weights not available offline, reported as absent, never as 0): "
                    + "; ".join(f"{k}: {v}" for k, v in absent.items()))

@@ -413,6 +413,13 @@ class _Evaluator:
             "models": models,
             "comparisons": comparisons,
             "action_response": response,
+            # the world metrics' frame features per observation (goal 0), for distances pooled over
+            # environments and seeds (summary.json's `distances`)
+            "features": None if self.world is None else {
+                "uids": [str(u) for u in merged["uids"]],
+                "idm": {"gt": np.round(merged["idmfeat/gt"], 5).tolist(),
+                        "model": np.round(merged["idmfeat/model"][:, 0], 5).tolist(),
+                        "context": np.round(merged["idmfeat/context"], 5).tolist()}},
             "seeds": {"sample_seed": cfg.seed, "bootstrap_seed": cfg.seed, "n_boot": cfg.n_boot,
                       "per_sample_generators": "sha256(seed|uid|g<goal>[|<horizon>s]) -> torch.Generator"},
             "config": {**asdict(cfg), "goals_per_obs": self.goals},

@@ -9,6 +9,10 @@ Both are set statistics (one number per pair of sets), computed in float64 numpy
 - `kernel_distance(a, b)`: the unbiased estimate of the squared MMD with KID's polynomial kernel
   k(x, y) = (x.y / D + 1)^3 over the whole sets (no subsets), so it has no bias from the set size
   and can be slightly negative when both sets come from one distribution.
+- `kid_against_floor(real, fake)`: the kernel distance of a generated set next to its floor, the
+  distance between two halves of the real set at the same sample size, over random half splits of
+  the observations (see its docstring). A set distance from a few dozen samples is dominated by
+  its sampling noise; only its difference from that floor says anything.
 """
 
 from __future__ import annotations
@@ -58,4 +62,40 @@ def kernel_distance(a: np.ndarray, b: np.ndarray, degree: int = 3) -> float:
     return float(within_a + within_b - 2.0 * k_ab.mean())
 
 
-__all__ = ["frechet_distance", "kernel_distance"]
+def kid_against_floor(real: np.ndarray, fake: np.ndarray, *, splits: int = 200, seed: int = 0,
+                      level: float = 0.95, degree: int = 3) -> dict:
+    """KID of `fake` against `real` beside the real-vs-real floor, at the same sample size.
+
+    real, fake: `(n, D)`, row i of each from the same observation (the true future and the generated
+    frame). Each of `splits` random half splits of the n observations into A and B (seeded) gives
+        model = KID(real[A], fake[B])      floor = KID(real[A], real[B])
+    both n/2 against n/2 and never pairing an observation with itself, so the floor is what a perfect
+    sampler scores at this n. Returns {"model", "floor", "model_minus_floor"}: each the mean over the
+    splits with the percentile interval of the split-to-split spread, plus n and splits. A set no
+    better than the real one has model_minus_floor >= 0; "better than the floor" (below 0 beyond its
+    interval) means a set closer to the real halves than they are to each other, which a set of
+    blurred means can reach only when the features reward it.
+    """
+    real, fake = _check_sets(real, fake, "kid_against_floor", 4)
+    if len(real) != len(fake):
+        raise ValueError(f"kid_against_floor pairs rows by observation: got {len(real)} real and {len(fake)} generated")
+    rng = np.random.default_rng(seed)
+    n, half = len(real), len(real) // 2
+    model, floor = [], []
+    for _ in range(int(splits)):
+        perm = rng.permutation(n)
+        a, b = perm[:half], perm[half: 2 * half]
+        model.append(kernel_distance(real[a], fake[b], degree))
+        floor.append(kernel_distance(real[a], real[b], degree))
+    model, floor = np.asarray(model), np.asarray(floor)
+    alpha = (1.0 - level) / 2.0
+
+    def row(values: np.ndarray) -> dict:
+        lo, hi = np.quantile(values, [alpha, 1.0 - alpha])
+        return {"mean": float(values.mean()), "ci_low": float(lo), "ci_high": float(hi)}
+
+    return {"model": row(model), "floor": row(floor), "model_minus_floor": row(model - floor), "n": int(n),
+            "n_per_half": int(half), "splits": int(splits)}
+
+
+__all__ = ["frechet_distance", "kernel_distance", "kid_against_floor"]

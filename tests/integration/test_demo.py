@@ -283,6 +283,12 @@ def test_mini_demo_end_to_end_and_resume(tmp_path, capsys):
         assert [r["horizon_s"] for r in rows] == [1.0, 2.0] and all(math.isfinite(r["mean"]) for r in rows)
         assert isinstance(entry["gate"]["passes"], bool) and len(entry["gate"]["checks"]) == 5
     assert all(r["mean"] > 5 for r in following["world"]["mirrored"]["response_all"])
+    # the world-metric features pooled over environments: each arm's kernel distance beside its floor
+    dist = s["distances"]["groups"]["world_heldout"]["rollout_4fps"]["parallel"]  # 4 observations (office has 3)
+    assert [r["horizon_s"] for r in dist["model"]] == [1.0, 2.0]
+    for row in dist["model"] + dist["copy_last"]:
+        assert row["floor"]["ci_low"] <= row["floor"]["mean"] <= row["floor"]["ci_high"] and row["n"] >= 4
+    assert "real-vs-real floor" in first.out
     assert "Action following" in page
     assert envs == {"world_office", "world_heldout"}
     n_checked = 0

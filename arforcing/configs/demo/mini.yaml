@@ -37,7 +37,7 @@ arms:
 
 eval:
   horizons_s: [1, 2]
-  samples: 3
+  samples: 4  # >= 4: the pooled kernel distance needs two halves of >= 2
   batch_size: 4
   n_boot: 200
   video_samples: 1
