@@ -422,17 +422,27 @@ MAX_GOALS_PER_OBS = 4096
 
 
 def _validate(cfg: Config) -> None:
-    positive = {
-        "train.batch_size": cfg.train.batch_size,
-        "train.max_steps": cfg.train.max_steps,
-        "optim.grad_accum": cfg.optim.grad_accum,
-        "checkpoint.every": cfg.checkpoint.every,
-        "model.context_size": cfg.model.context_size,
-        "data.goals_per_obs": cfg.data.goals_per_obs,
+    # integer fields and their lowest value: 1 (a count) or 0 (0: off or the default)
+    bounded = {
+        "train.batch_size": (cfg.train.batch_size, 1),
+        "train.max_steps": (cfg.train.max_steps, 1),
+        "optim.grad_accum": (cfg.optim.grad_accum, 1),
+        "checkpoint.every": (cfg.checkpoint.every, 1),
+        "model.context_size": (cfg.model.context_size, 1),
+        "data.goals_per_obs": (cfg.data.goals_per_obs, 1),
+        "data.traj_stride": (cfg.data.traj_stride, 1),
+        "checkpoint.keep_every": (cfg.checkpoint.keep_every, 0),
+        "data.cache_frames": (cfg.data.cache_frames, 0),
+        "data.num_workers": (cfg.data.num_workers, 0),
+        "data.pixel_resolution": (cfg.data.pixel_resolution, 0),
+        "train.num_threads": (cfg.train.num_threads, 0),
+        "optim.warmup_steps": (cfg.optim.warmup_steps, 0),
+        "log.image_every": (cfg.log.image_every, 0),
     }
-    for key, value in positive.items():
-        if value < 1:
-            raise ConfigError(f"{key} = {value}: expected a positive integer")
+    for key, (value, lowest) in bounded.items():
+        if value < lowest:
+            raise ConfigError(f"{key} = {value}: " + ("expected a positive integer" if lowest else
+                                                     "expected an integer >= 0 (0: off or the default)"))
     o = cfg.optim
     for key, value in (("optim.lr", o.lr), ("optim.eps", o.eps), ("model.action_scale", cfg.model.action_scale),
                        ("model.time_scale", cfg.model.time_scale)):
@@ -454,20 +464,6 @@ def _validate(cfg: Config) -> None:
     for i, beta in enumerate(cfg.optim.betas):
         if not 0.0 <= beta < 1.0:  # also false for NaN; Adam's running averages need a decay in [0, 1)
             raise ConfigError(f"optim.betas = {cfg.optim.betas}: beta{i + 1} = {beta}: expected a value in [0, 1)")
-    non_negative = {
-        "checkpoint.keep_every": cfg.checkpoint.keep_every,
-        "data.cache_frames": cfg.data.cache_frames,
-        "data.num_workers": cfg.data.num_workers,
-        "data.pixel_resolution": cfg.data.pixel_resolution,
-        "train.num_threads": cfg.train.num_threads,
-        "optim.warmup_steps": cfg.optim.warmup_steps,
-        "log.image_every": cfg.log.image_every,
-    }
-    for key, value in non_negative.items():
-        if value < 0:
-            raise ConfigError(f"{key} = {value}: expected an integer >= 0 (0: off or the default)")
-    if cfg.data.traj_stride < 1:
-        raise ConfigError(f"data.traj_stride = {cfg.data.traj_stride}: expected a positive integer")
     if cfg.data.image_size < 1:
         raise ConfigError(f"data.image_size = {cfg.data.image_size}: expected a positive number of pixels")
     if cfg.data.min_goal > cfg.data.max_goal:

@@ -109,14 +109,18 @@ def gate_verdict(response: dict | None, vs_base: dict, arm: str, group: str, mod
     return {"passes": all(c["passes"] for c in checks), "checks": checks}
 
 
+def rollout_modes(loaded: dict, envs) -> list[str]:
+    """The rollout-mode names evaluated on any of `envs` in loaded[(arm, seed)]["visual"][(env, mode)]."""
+    return sorted({m for files in loaded.values() for (e, m) in files["visual"] if e in envs and m.startswith("rollout")})
+
+
 def action_following(loaded: dict, seeds_of: dict[str, list[int]], groups: dict[str, list[str]], vs_base: dict, *,
                      gate: Gate = Gate(), seed: int = 0, n_boot: int = 2000) -> dict:
     """summary.json's `action_following`: loaded[(arm, seed)]["visual"][(env, mode)] = eval JSON."""
     out: dict = {"gate": asdict(gate), "groups": {}}
     arms = list(seeds_of)
     for group, envs in groups.items():
-        modes = {m for files in loaded.values() for (e, m) in files["visual"] if e in envs and m.startswith("rollout")}
-        for mode in sorted(modes):
+        for mode in rollout_modes(loaded, envs):
             entry: dict = {"arms": {}, "world": None, "horizons_s": None}
             for arm in arms:
                 blocks: dict[int, list[dict]] = {}

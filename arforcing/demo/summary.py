@@ -25,7 +25,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from arforcing.demo.action_following import action_following
+from arforcing.demo.action_following import action_following, rollout_modes
 from arforcing.evaluation.stats import Interval, difference_entry, hierarchical_bootstrap
 from arforcing.metrics import METRICS
 
@@ -195,9 +195,7 @@ class _Builder:
 
         out: dict = {}
         for group, envs in self.groups.items():
-            modes = {m for files in self.loaded.values() for (e, m) in files["visual"] if e in envs
-                     and m.startswith("rollout")}
-            for mode in sorted(modes):
+            for mode in rollout_modes(self.loaded, envs):
                 horizons = self._horizons(group, mode)
                 for arm in self.arms:
                     real, fake, ctx = [], [], []

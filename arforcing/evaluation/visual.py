@@ -205,18 +205,17 @@ class _Evaluator:
         """Model images at every horizon `(B, G, H, 3, S, S)`, if keep_all all rollout steps, and
         with world metrics the frames one step before each horizon (rollout mode)."""
         b, g, plan = len(batch.observations), self.goals, self.plan
-        x = batch.x_cond.repeat_interleave(g, dim=0)
-        keys = [f"{o.uid}|g{j}" for o in batch.observations for j in range(g)]
+        x, keys = self._expanded(batch.x_cond), self._keys(batch.observations)
         if plan.mode == "time":
             per_h = []
             for h, sec in enumerate(plan.horizons_s):
                 gens = sample_generators(self.cfg.seed, [f"{k}|{sec:g}s" for k in keys])
-                y = batch.y[:, h].repeat_interleave(g, dim=0)
+                y = self._expanded(batch.y[:, h])
                 per_h.append(self.p.predict_time(x, y, batch.rel_t[h].expand(b * g), gens))
             return torch.stack(per_h, dim=1).unflatten(0, (b, g)), None, None
         steps = [s - 1 for s in plan.steps]
         keep = None if keep_all else (self.world.keep_steps(steps) if self.world else steps)
-        out = self.p.rollout(x, batch.y.repeat_interleave(g, dim=0), batch.rel_t, sample_generators(self.cfg.seed, keys), keep)
+        out = self._rollout_fn(batch)(x, self._expanded(batch.y), keep)
         if self.world is not None:
             scored, prev = self.world.split_kept(out, keep, steps, x[:, -1])
         else:
@@ -334,8 +333,8 @@ class _Evaluator:
         # a predictor that reports its rollout steps moves the bar per generated frame (a batch of
         # rollouts takes long); otherwise it moves per observation when a batch is done
         per_frame = show and self.plan.mode == "rollout" and hasattr(self.p, "on_frame")
-        frames_per_obs = self.goals * (self.plan.n_steps + (sum(1 + s for s in self.response.steps[-1:]) * 2
-                                                            if self.response else 0))
+        counterfactual = (self.response.steps[-1] + 1) * len(ar.COUNTERFACTUALS) if self.response else 0
+        frames_per_obs = self.goals * (self.plan.n_steps + counterfactual)
         scale = frames_per_obs if per_frame else 1
         bar = tqdm(total=len(self.obs) * scale, initial=(len(self.obs) - len(todo)) * scale,
                    unit="frame" if per_frame else "obs", disable=not show,
