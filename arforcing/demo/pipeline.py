@@ -308,7 +308,8 @@ class Demo:
         from arforcing.diffusion.respace import chain_timesteps
 
         steps = self.p.diffusion.diffusion_steps
-        summary = build_summary(runs, groups, reference="parallel", seed=0, n_boot=self.p.eval.n_boot,
+        summary = build_summary(runs, groups, reference="parallel", contrasts=self.p.contrasts, seed=0,
+                                n_boot=self.p.eval.n_boot,
                                 extra={"profile": profile_dict(self.p), "arms": self._arms_block(trained),
                                        # the model timesteps of one frame's sampler, first to last
                                        "sampler_timesteps": chain_timesteps(steps, self.p.eval.steps),

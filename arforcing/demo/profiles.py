@@ -177,6 +177,9 @@ class DemoProfile:
     # one pretraining (seed 0) that every seed's arms fork from, as the paper fine-tunes the one NWM
     # checkpoint: seeds then vary the fine-tuning only (its data order and noise), not the base
     shared_pretrain: bool = False
+    # paired differences A - B that lead the verdict, before every arm - parallel (A, B: arm names or
+    # "pretrained"), e.g. AR Forcing against its ground-truth-context twin
+    contrasts: tuple[tuple[str, str], ...] = ()
     budget_s: dict[str, float] = field(default_factory=dict)
 
     def arm(self, name: str) -> ArmSpec:
@@ -431,6 +434,13 @@ def validate_profile(p: DemoProfile) -> None:
     if unknown:
         raise ValueError(f"profile {p.name!r}: eval.plan_arms names {unknown}, which are not arms of the profile; "
                          f"arms: {names}")
+    for pair in p.contrasts:
+        if len(pair) != 2 or pair[0] == pair[1]:
+            raise ValueError(f"profile {p.name!r}: contrasts entry {list(pair)}: expected [A, B], two different arms")
+        missing = [n for n in pair if n not in names + (["pretrained"] if p.eval.eval_fork_point else [])]
+        if missing:
+            raise ValueError(f"profile {p.name!r}: contrasts entry {list(pair)} names {missing}, which are not "
+                             f"evaluated arms of the profile; arms: {names}")
     for a in p.arms:
         if a.init not in ("pretrain", "scratch"):
             raise ValueError(f"arm {a.name}: init {a.init!r}, expected pretrain or scratch")

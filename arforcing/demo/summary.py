@@ -10,7 +10,8 @@ mean over drawn seeds of the per-seed means (each seed weighs the same). With on
 ordinary bootstrap over samples. Training variation between seeds therefore widens the interval
 instead of being hidden in a pooled sample count.
 
-Paired differences (arm - parallel, and model - baseline) pair each sample with the same sample
+Paired differences (the profile's contrasts, e.g. AR Forcing - its ground-truth-context twin, then
+every arm - parallel, and model - baseline) pair each sample with the same sample
 of the same seed: all arms of a seed are evaluated on the same observations with the same noise.
 `excludes_zero` and the verdict say whether the 95% interval leaves zero out; with fewer than
 MIN_N_VERDICT paired samples no verdict is given (the interval is still reported).
@@ -45,16 +46,30 @@ class EvalRun:
 
 
 # ----------------------------------------------------------------------------- statistics
+def _seed_spread(groups: Sequence[np.ndarray]) -> list[dict]:
+    """Per column: each seed's mean and their standard deviation (None with one seed), shown next to the
+    interval so that a reader sees how much of it is training variation between seeds."""
+    means = np.stack([np.asarray(g, dtype=np.float64).reshape(len(g), -1).mean(axis=0) for g in groups])
+    return [{"seed_means": [round(float(v), 6) for v in means[:, j]],
+             "seed_sd": float(means[:, j].std(ddof=1)) if len(means) > 1 else None} for j in range(means.shape[1])]
+
+
+def _statistic(groups: Sequence[np.ndarray], *, seed: int, n_boot: int) -> list[dict]:
+    boot = hierarchical_bootstrap(groups, seed=seed, n_boot=n_boot)
+    return [{**r, **spread} for r, spread in zip(boot, _seed_spread(groups))]
+
+
 def _difference(groups: Sequence[np.ndarray], higher_is_better: bool, *, seed: int, n_boot: int) -> list[dict]:
     rows = []
-    for r in hierarchical_bootstrap(groups, seed=seed, n_boot=n_boot):
+    for r in _statistic(groups, seed=seed, n_boot=n_boot):
+        spread = {"n_seeds": r["n_seeds"], "seed_means": r["seed_means"], "seed_sd": r["seed_sd"]}
         if r["ci_low"] is None or r["n"] < MIN_N_VERDICT:
             # a percentile bootstrap of a handful of values is not a 95% interval (with n = 2 both
             # values negative already "excludes zero"): report the numbers, claim nothing
             rows.append({**r, "excludes_zero": False, "verdict": f"too few samples (n < {MIN_N_VERDICT}) for a verdict"})
             continue
         entry = difference_entry(Interval(r["mean"], r["ci_low"], r["ci_high"], r["n"]), higher_is_better)
-        rows.append({**entry, "n_seeds": r["n_seeds"]})
+        rows.append({**entry, **spread})
     return rows
 
 
@@ -90,10 +105,14 @@ def _records(items: Iterable[dict], key_fields: tuple[str, ...], env: str) -> di
 # ----------------------------------------------------------------------------- assembly
 class _Builder:
     def __init__(self, runs: Sequence[EvalRun], env_groups: dict[str, list[str]], *, reference: str, seed: int,
-                 n_boot: int):
+                 n_boot: int, contrasts: Sequence[tuple[str, str]] = ()):
         self.runs, self.groups, self.reference, self.seed, self.n_boot = runs, env_groups, reference, seed, n_boot
         self.loaded = {(r.arm, r.seed): _load_dir(r.path) for r in runs}
         self.arms = list(dict.fromkeys(r.arm for r in runs))
+        # the paired differences: the named contrasts first (they lead the verdict), then arm - reference
+        pairs = [tuple(c) for c in contrasts if c[0] in self.arms and c[1] in self.arms]
+        pairs += [(a, reference) for a in self.arms if a != reference and reference in self.arms]
+        self.pairs = list(dict.fromkeys(pairs))
         self.seeds_of = {a: sorted(r.seed for r in runs if r.arm == a) for a in self.arms}
         self.absent: dict[str, str] = {}
 
@@ -117,7 +136,7 @@ class _Builder:
             arr = arr[np.isfinite(arr).all(axis=1)]
             if len(arr):
                 groups.append(arr)
-        return hierarchical_bootstrap(groups, seed=self.seed, n_boot=self.n_boot) if groups else None
+        return _statistic(groups, seed=self.seed, n_boot=self.n_boot) if groups else None
 
     def _paired(self, a: dict[int, dict], b: dict[int, dict], higher: bool) -> list[dict] | None:
         groups = []
@@ -158,18 +177,18 @@ class _Builder:
                         self._set_statistic(results, baselines, group, mode, metric, horizons)
                         continue
                     higher = METRICS[metric].higher_is_better
-                    ref_units = self._visual_units(ref, group, mode, "model", metric) if ref in self.arms else {}
+                    units_of = {arm: self._visual_units(arm, group, mode, "model", metric) for arm in self.arms}
+                    for a, b in self.pairs:
+                        d = self._paired(units_of[a], units_of[b], higher) if units_of[a] and units_of[b] else None
+                        if d is not None:
+                            diffs.setdefault(f"{a}-{b}", {}).setdefault(group, {}).setdefault(mode, {})[metric] = \
+                                _with_h(horizons, d)
                     for arm in self.arms:
-                        units = self._visual_units(arm, group, mode, "model", metric)
+                        units = units_of[arm]
                         stat = self._stat(units)
                         if stat is not None:
                             results.setdefault(arm, {}).setdefault(group, {}).setdefault(mode, {})[metric] = {
                                 "status": "ok", "per_horizon": _with_h(horizons, stat)}
-                        if arm != ref and ref_units:
-                            d = self._paired(units, ref_units, higher)
-                            if d is not None:
-                                diffs.setdefault(f"{arm}-{ref}", {}).setdefault(group, {}).setdefault(mode, {})[metric] = \
-                                    _with_h(horizons, d)
                         for base in ("copy_last", "mean_frame"):
                             b_units = self._visual_units(arm, group, mode, base, metric)
                             d = self._paired(units, b_units, higher) if b_units else None
@@ -261,7 +280,6 @@ class _Builder:
                     horizon_field: str) -> tuple[dict, dict]:
         """Planning (kind "plan") or closed loop: per arm / group / horizon seconds / metric."""
         results, diffs = {}, {}
-        ref = self.reference
         for group in self.groups:
             per: dict[str, dict[int, dict[str, dict]]] = {}
             for arm in self.arms:
@@ -284,12 +302,14 @@ class _Builder:
                         stat = self._stat(units)
                         if stat is not None:
                             results.setdefault(arm, {}).setdefault(group, {}).setdefault(sec, {})[metric] = stat[0]
-                        if arm != ref and ref in per:
-                            ref_units = {s: {k: np.array([_num(r["metrics"][metric])]) for k, r in recs.items()
-                                             if r[horizon_field] == frames} for s, recs in per[ref].items()}
-                            d = self._paired(units, ref_units, higher_map.get(metric, False))
+                        for a, b in self.pairs:
+                            if a != arm or b not in per:
+                                continue
+                            b_units = {s: {k: np.array([_num(r["metrics"][metric])]) for k, r in recs.items()
+                                           if r[horizon_field] == frames} for s, recs in per[b].items()}
+                            d = self._paired(units, b_units, higher_map.get(metric, False))
                             if d is not None:
-                                diffs.setdefault(f"{arm}-{ref}", {}).setdefault(group, {}).setdefault(sec, {})[
+                                diffs.setdefault(f"{a}-{b}", {}).setdefault(group, {}).setdefault(sec, {})[
                                     metric] = d[0]
         return results, diffs
 
@@ -303,11 +323,13 @@ def _with_h(horizons: Sequence[float], rows: Sequence[dict]) -> list[dict]:
 
 
 def build_summary(runs: Sequence[EvalRun], env_groups: dict[str, list[str]], *, reference: str = "parallel",
-                  seed: int = 0, n_boot: int = 2000, extra: dict | None = None) -> dict:
-    """The summary dict (see module docstring); `extra` (profile, arms, timing) is merged in."""
+                  contrasts: Sequence[tuple[str, str]] = (), seed: int = 0, n_boot: int = 2000,
+                  extra: dict | None = None) -> dict:
+    """The summary dict (see module docstring); `extra` (profile, arms, timing) is merged in. `contrasts`:
+    (A, B) arm pairs whose paired differences come first, before every arm - `reference`."""
     if not runs:
         raise ValueError("no evaluated runs to summarise")
-    b = _Builder(runs, env_groups, reference=reference, seed=seed, n_boot=n_boot)
+    b = _Builder(runs, env_groups, reference=reference, seed=seed, n_boot=n_boot, contrasts=contrasts)
     results, baselines, diffs, vs_base = b.visual()
     plan, plan_diffs = b._trajectory("plan", ("frames", "index"), PLAN_HIGHER, "frames")
     closed, closed_diffs = b._trajectory("closed_loop", ("goal_frames", "index"), CLOSED_HIGHER, "goal_frames")
@@ -318,7 +340,9 @@ def build_summary(runs: Sequence[EvalRun], env_groups: dict[str, list[str]], *, 
         "statistics": {"level": LEVEL, "n_boot": n_boot, "bootstrap_seed": seed,
                        "method": "two-level percentile bootstrap: seeds, then samples within each seed; "
                                  "paired differences pair the same sample of the same seed",
-                       "reference_arm": reference, "min_samples_for_a_verdict": MIN_N_VERDICT},
+                       "reference_arm": reference, "contrasts": [f"{a}-{c}" for a, c in b.pairs],
+                       "seed_spread": "seed_means / seed_sd: each seed's mean and their standard deviation",
+                       "min_samples_for_a_verdict": MIN_N_VERDICT},
         "environments": env_groups,
         "seeds": {a: b.seeds_of[a] for a in b.arms},
         "absent_metrics": b.absent,

@@ -1,7 +1,8 @@
 """The terminal summary of a demo run: per environment and mode, every arm, baselines, differences.
 
 Cells are `mean [ci_low, ci_high]`; a paired difference whose 95% CI excludes zero is marked `*`
-with the direction (`+` = the arm is better than the reference by the metric's own sense).
+with the direction (`+` = A is better than B by the metric's own sense), followed with several seeds by
+`sd` (the standard deviation of the per-seed means).
 """
 
 from __future__ import annotations
@@ -30,7 +31,8 @@ def _diff_cell(entry: dict | None, digits: int = 3) -> str:
     mark = ""
     if entry.get("excludes_zero"):
         mark = " *+" if entry.get("verdict") == "A better" else " *-"
-    return f"{entry['mean']:+.{digits}f} [{entry['ci_low']:+.{digits}f},{entry['ci_high']:+.{digits}f}]{mark}"
+    spread = f" sd {entry['seed_sd']:.{digits}f}" if entry.get("seed_sd") is not None else ""
+    return f"{entry['mean']:+.{digits}f} [{entry['ci_low']:+.{digits}f},{entry['ci_high']:+.{digits}f}]{mark}{spread}"
 
 
 def _rows_for(block: dict, group: str, mode: str, metric: str) -> list[dict] | None:

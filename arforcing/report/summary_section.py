@@ -3,8 +3,9 @@
 The per-run sections below it show one (arm, seed) evaluation at a time; this section shows what
 the demo's question is about, pooled over seeds exactly as summary.json computed it (arforcing.demo.
 summary): per environment, mode and metric, every arm's mean with its 95% CI next to the trivial
-baselines, then each arm minus the reference arm (paired, same samples and seeds) and each arm
-minus each baseline, and the planning and closed-loop differences. Nothing is recomputed here.
+baselines, then the profile's contrasts and each arm minus the reference arm (paired, same samples and
+seeds; with several seeds the standard deviation of the per-seed means beside each CI), each arm minus
+each baseline, and the planning and closed-loop differences. Nothing is recomputed here.
 """
 
 from __future__ import annotations
@@ -32,8 +33,9 @@ def _interval(e: dict | None, signed: bool = False) -> str:
     cls = ""
     if signed and e.get("excludes_zero"):
         cls = "better" if e.get("verdict") == "A better" else "worse"
+    spread = f' sd<sub>seeds</sub> {e["seed_sd"]:.3f}' if e.get("seed_sd") is not None else ""
     return (f'<td class="{cls}" title="{_esc(e.get("verdict", ""))}">{mean} <span class="note">'
-            f'[{e["ci_low"]:{sign}.3f}, {e["ci_high"]:{sign}.3f}]</span></td>')
+            f'[{e["ci_low"]:{sign}.3f}, {e["ci_high"]:{sign}.3f}]{spread}</span></td>')
 
 
 def _per_horizon(block: dict, name: str, env: str, mode: str, metric: str) -> list[dict] | None:
@@ -70,7 +72,7 @@ def _visual_block(summary: dict, env: str, mode: str, metric: str, horizons: Seq
         f'<tr class="{"baseline" if base else "model"}"><td class="label">{_esc(label)}</td>'
         f'{"".join(_interval(r) for r in res)}<td>{res[0].get("n", "")}</td></tr>' for label, base, res in rows)
     diffs = []
-    for block_name, title in (("differences", "arm − reference arm"), ("vs_baselines", "arm − baseline")):
+    for block_name, title in (("differences", "arm − arm"), ("vs_baselines", "arm − baseline")):
         for pair in summary.get(block_name, {}):
             res = _per_horizon(summary[block_name], pair, env, mode, metric)
             if res:

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from arforcing.config import ConfigError
 from arforcing.demo.profiles import get_profile
 from arforcing.demo.stages import StagePlan, StageRunner
 from arforcing.demo.summary import EvalRun, build_summary
@@ -101,6 +102,31 @@ def test_summary_on_synthetic_runs(tmp_path):
     assert summary_section({"visual": {}}) == ""
 
 
+def test_contrasts_lead_the_differences_with_the_seed_spread(tmp_path):
+    rng = np.random.default_rng(3)
+    n = 20
+    runs = []
+    for seed, shift in enumerate((0.5, 1.0, 1.5)):  # the control's gap varies between seeds
+        base = rng.normal(20.0, 1.0, size=(n, 2))
+        for arm, offset in (("parallel", 0.0), ("ctrl", 1.0), ("ar", 1.0 + shift)):
+            _write_run(tmp_path / f"{arm}_s{seed}", base + offset, base - 3.0, [1.0 - offset / 4] * n, [0.0] * n)
+            runs.append(EvalRun(arm, seed, tmp_path / f"{arm}_s{seed}"))
+    s = build_summary(runs, {"world_a": ["world_a"]}, contrasts=[("ar", "ctrl"), ("ghost", "ar")], n_boot=300)
+    # the contrast comes first, an arm that was not evaluated is left out, then every arm - parallel
+    assert list(s["differences"]) == ["ar-ctrl", "ctrl-parallel", "ar-parallel"]
+    assert s["statistics"]["contrasts"] == ["ar-ctrl", "ctrl-parallel", "ar-parallel"]
+    d = s["differences"]["ar-ctrl"]["world_a"]["time"]["psnr"][0]
+    assert d["mean"] == pytest.approx(1.0) and d["n_seeds"] == 3
+    assert d["seed_means"] == pytest.approx([0.5, 1.0, 1.5]) and d["seed_sd"] == pytest.approx(0.5)
+    assert s["planning_differences"]["ar-ctrl"]["world_a"]["2"]["ate"]["mean"] == pytest.approx(-0.25)
+    # each arm's mean carries its seeds' spread too; the report and the terminal show it
+    assert len(s["visual"]["ar"]["world_a"]["time"]["psnr"]["per_horizon"][0]["seed_means"]) == 3
+    assert "ar - ctrl" in format_summary(s) and " sd 0.500" in format_summary(s)
+    from arforcing.report.summary_section import summary_section
+
+    assert "sd<sub>seeds</sub> 0.500" in summary_section(s)
+
+
 def test_hierarchical_bootstrap_counts_seed_variation():
     rng = np.random.default_rng(1)
     # three seeds whose means differ a lot, small noise inside each seed
@@ -122,6 +148,9 @@ def test_hierarchical_bootstrap_counts_seed_variation():
 
 
 def test_profile_overrides_and_validation():
+    with pytest.raises(ConfigError, match="contrasts entry"):
+        get_profile("quick", ["contrasts=[[ar_L8, nope]]"])
+    assert get_profile("control").contrasts == (("ar_L8", "ar_L8_gt_context"),)
     p = get_profile("quick", ["train.lr=3e-4", "arms.ar_L8.objective.len_traj_pred=4", "eval.horizons_s=[1,2]"],
                     seeds=2)
     assert p.train.lr == 3e-4 and p.arm("ar_L8").overrides[-1] == "objective.len_traj_pred=4"

@@ -14,6 +14,7 @@ eval:
   plan_horizons_s: []  # the question is the rollout's, not planning's; planning is full's
   closed_loop_goals_s: []
 
+contrasts: [[ar_L8, ar_L8_gt_context]]  # the verdict's first row: the paper's mechanism
 seeds: 3
 shared_pretrain: false  # the seeds' CIs include the base's variation
 

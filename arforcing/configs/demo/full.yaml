@@ -74,6 +74,8 @@ eval:
   world_metrics_steps: 1000
   policy_steps: 1000  # the CPU-sized GNM and NoMaD beside the world model
 
+# the verdict's first row: AR Forcing against its ground-truth-context twin (the paper's mechanism)
+contrasts: [[ar_L8, ar_L8_gt_context]]
 seeds: 3
 extra_seeds: 1
 # one pretraining (seed 0) that every seed's arms fork from, as the paper fine-tunes the one NWM checkpoint:
