@@ -137,7 +137,8 @@ function drawMap() {
     ctx.fillStyle = "#555";
     const cs = config.map.cell_size * t.scale;
     config.map.grid.forEach((row, iy) => row.forEach((v, ix) => {
-      if (v) { const [x, y] = t.to([ix * config.map.cell_size, (iy + 1) * config.map.cell_size]); ctx.fillRect(x, y, cs, cs); }
+      // one pixel of overlap: cells at fractional positions would otherwise leave seams
+      if (v) { const [x, y] = t.to([ix * config.map.cell_size, (iy + 1) * config.map.cell_size]); ctx.fillRect(x, y, cs + 1, cs + 1); }
     }));
   }
   drawPath(ctx, t, state.recorded_path, "#ccc", 1);
