@@ -106,6 +106,28 @@ class ObjectiveConfig:
 
 
 @dataclass
+class ParallelConfig(ObjectiveConfig):
+    """NWM's parallel supervision, the default schedule. No settings of its own: the targets per context
+    and their offsets are `data.goals_per_obs`, `data.min_goal` and `data.max_goal`, which the
+    evaluation's time mode shares."""
+
+    name: str = "parallel"
+
+
+# objective.name -> the dataclass of its section. A schedule's module registers its own when imported
+# (`arforcing.training.objectives.register_objective`); the default schedule's is here, so that `Config()`
+# and a file naming no other schedule need nothing beyond this module.
+OBJECTIVE_CONFIGS: dict[str, type[ObjectiveConfig]] = {"parallel": ParallelConfig}
+
+
+def register_objective_config(name: str, cls: type[ObjectiveConfig]) -> None:
+    """Make `objective.name = name` parse its section with the dataclass `cls`."""
+    if not (isinstance(cls, type) and dataclasses.is_dataclass(cls) and issubclass(cls, ObjectiveConfig)):
+        raise TypeError(f"objective {name!r}: its config must be a dataclass deriving from ObjectiveConfig")
+    OBJECTIVE_CONFIGS[name] = cls
+
+
+@dataclass
 class OptimConfig:
     lr: float = 8e-5
     weight_decay: float = 0.0
@@ -165,7 +187,7 @@ class Config:
     model: ModelConfig = field(default_factory=ModelConfig)
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
     data: DataConfig = field(default_factory=DataConfig)
-    objective: ObjectiveConfig = field(default_factory=lambda: _objective_classes()["parallel"].Config())
+    objective: ObjectiveConfig = field(default_factory=ParallelConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     ema: EMAConfig = field(default_factory=EMAConfig)
     init: InitConfig = field(default_factory=InitConfig)
@@ -246,19 +268,13 @@ def _field_choices(section: Any, sec_name: str, key: str, table: dict) -> tuple 
     return None
 
 
-def _objective_classes() -> dict[str, Any]:
-    """The registered objectives (importing the package registers the built-in ones)."""
-    from arforcing.training.objectives import OBJECTIVES
-
-    return OBJECTIVES
-
-
 def _select_objective(cfg: "Config", name: Any, source: str) -> None:
     """Switch `cfg.objective` to the config class of objective `name`, keeping the shared fields."""
-    objectives = _objective_classes()
-    if not isinstance(name, str) or name not in objectives:
-        raise ConfigError(f"{source}: objective.name = {name!r}: expected one of {', '.join(sorted(objectives))}")
-    cls = objectives[name].Config
+    if not isinstance(name, str) or name not in OBJECTIVE_CONFIGS:
+        raise ConfigError(f"{source}: objective.name = {name!r}: expected one of {', '.join(sorted(OBJECTIVE_CONFIGS))} "
+                          "(a schedule is known once its module is imported; `import arforcing.training.objectives` "
+                          "registers the built-in ones)")
+    cls = OBJECTIVE_CONFIGS[name]
     if type(cfg.objective) is cls:
         return
     old = cfg.objective
@@ -273,7 +289,7 @@ def _objective_field_check(cfg: "Config", key: str, source: str) -> None:
     types = _section_types(type(section))
     if key in types:
         return
-    owners = sorted(n for n, c in _objective_classes().items() if key in c.Config.__dataclass_fields__)
+    owners = sorted(n for n, c in OBJECTIVE_CONFIGS.items() if key in c.__dataclass_fields__)
     hint = f" (a field of objective {', '.join(owners)}; set objective.name first)" if owners else ""
     raise ConfigError(f"{source}: unknown field objective.{key} for objective {section.name!r}{hint}; "
                       f"valid fields: {', '.join(types)}")

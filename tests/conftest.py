@@ -30,9 +30,11 @@ def test_objective(monkeypatch):
     """Registers the test-only `test_regression` schedule for one test (tests/toys.py)."""
     from toys import Regression
 
+    from arforcing.config import OBJECTIVE_CONFIGS
     from arforcing.training.objectives import OBJECTIVES
 
     monkeypatch.setitem(OBJECTIVES, Regression.name, Regression)
+    monkeypatch.setitem(OBJECTIVE_CONFIGS, Regression.name, Regression.Config)
     return Regression
 
 

@@ -77,6 +77,8 @@ def run_config(p: DemoProfile, *, arm: ArmSpec | None, seed: int, root: Path, la
                latent_shape: tuple[int, int], train_envs: list[str], init_path: str = "",
                progress: bool = True) -> Config:
     """The trainer config of the pretraining (`arm=None`) or of one arm, compute-matched."""
+    import arforcing.training.objectives  # noqa: F401  (registers the schedules an arm's overlay names)
+
     t = p.train
     source = f"demo profile {p.name!r}, run {arm.name if arm else 'pretrain'}"
     data = base_config(p, seed=seed, root=root, latents=latents, tokenizer_path=tokenizer_path,

@@ -19,6 +19,7 @@ import torch
 
 from arforcing.config import Config, load_config
 from arforcing.context import ContextUpdate
+from arforcing.training.objectives import objective_class  # also registers the schedules a run's config names
 from arforcing.utils.digest import sha256_file
 
 
@@ -43,8 +44,6 @@ class WorldModel:
     @property
     def len_traj_pred(self) -> int:
         """Frames of the longest self-generated context window trained on (1: ground truth only)."""
-        from arforcing.training.objectives import objective_class
-
         obj = self.config.objective
         return objective_class(obj.name).horizon(obj)
 

@@ -21,7 +21,7 @@ from test_trainer import make_toy_run, toy_config  # this folder is on sys.path 
 from toys import Regression
 
 from arforcing.training.checkpoint import resolve_checkpoint
-from arforcing.training.objectives import OBJECTIVES
+from arforcing.training.objectives import register_objective
 
 STEPS, PER_RANK = 3, 4
 RUNS = {
@@ -44,7 +44,7 @@ def _worker(rank: int, world: int, port: int, root: str) -> None:
     torch.set_num_threads(1)
     import torch.distributed as dist
 
-    OBJECTIVES[Regression.name] = Regression  # this spawned process only: the test schedule
+    register_objective(Regression)  # this spawned process only: the test schedule
     dist.init_process_group("gloo")  # one group for all runs: the trainer leaves a group it did not create
     try:
         for name, (objective, mode) in RUNS.items():

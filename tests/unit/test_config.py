@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 
+import arforcing.training.objectives  # noqa: F401  (registers the schedules the configs below name)
 from arforcing.config import Config, ConfigError, apply_overrides, config_from_dict, dump_config, load_config
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"

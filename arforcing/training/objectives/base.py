@@ -16,7 +16,7 @@ from typing import Any, Callable, ClassVar
 
 import torch
 
-from arforcing.config import ConfigError, ObjectiveConfig
+from arforcing.config import ConfigError, ObjectiveConfig, register_objective_config
 
 Metrics = dict[str, torch.Tensor]
 
@@ -163,6 +163,7 @@ def register_objective(cls: type[Objective]) -> type[Objective]:
     """Make `cls` selectable as `objective.name = cls.name` (its `Config` parses the section)."""
     if not (isinstance(cls.Config, type) and issubclass(cls.Config, ObjectiveConfig)):
         raise TypeError(f"objective {cls.__name__}: Config must be a dataclass deriving from ObjectiveConfig")
+    register_objective_config(cls.name, cls.Config)
     OBJECTIVES[cls.name] = cls
     return cls
 

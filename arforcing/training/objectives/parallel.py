@@ -7,20 +7,11 @@ teacher forcing; with NWM's 4 goals at offsets over a wide window it is NWM's sc
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 
 import torch
 
-from arforcing.config import ObjectiveConfig
+from arforcing.config import ParallelConfig
 from arforcing.training.objectives.base import ForwardCount, Objective, loss_terms, register_objective
-
-
-@dataclass
-class ParallelConfig(ObjectiveConfig):
-    """No settings of its own: the targets per context and their offsets are `data.goals_per_obs`,
-    `data.min_goal` and `data.max_goal`, which the evaluation's time mode shares."""
-
-    name: str = "parallel"
 
 
 @register_objective
