@@ -11,6 +11,8 @@ config becomes modules are written down once.
 
 from __future__ import annotations
 
+import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -20,6 +22,43 @@ import torch
 from arforcing.config import Config, ConfigError
 from arforcing.diffusion import create_diffusion
 from arforcing.models import CDiT_models
+
+
+# a training run's numbered checkpoints: DIR/checkpoints/step_00001000/ (arforcing.training.checkpoint writes them)
+STEP_DIR = re.compile(r"^step_(\d{8})$")
+
+
+def step_dir_name(step: int) -> str:
+    return f"step_{step:08d}"
+
+
+def complete_checkpoints(ckpt_root: Path) -> list[tuple[int, Path]]:
+    """(step, dir) of every complete numbered checkpoint, oldest first."""
+    if not ckpt_root.is_dir():
+        return []
+    found = []
+    for entry in ckpt_root.iterdir():
+        m = STEP_DIR.match(entry.name)
+        if m and entry.is_dir() and (entry / "state.json").is_file():
+            found.append((int(m.group(1)), entry))
+    return sorted(found)
+
+
+def resolve_checkpoint(path: str | Path) -> Path:
+    """A checkpoint directory from: a run dir, its checkpoints/ dir, `latest` or a step dir."""
+    p = Path(path)
+    if (p / "state.json").is_file():
+        return p
+    for root in (p / "checkpoints", p):
+        latest = root / "latest"
+        if latest.exists() and (latest / "state.json").is_file():
+            # the step directory `latest` points to, in the caller's form (relative stays relative:
+            # results recorded from a fresh and from a resumed run then name the same path)
+            return root / os.readlink(latest) if latest.is_symlink() else latest
+        found = complete_checkpoints(root)
+        if found:
+            return found[-1][1]
+    raise FileNotFoundError(f"no complete checkpoint under {p} (expected state.json, checkpoints/latest or step_*)")
 
 
 @dataclass(frozen=True)
@@ -56,8 +95,6 @@ def open_weights(path: str | Path) -> WeightsSource:
         _, raw = read_model_config(directory)
         ema = directory / raw["ema_file"] if raw.get("ema_file") else None
         return WeightsSource("model-dir", directory, directory / MODEL_FILE, ema)
-    from arforcing.training.checkpoint import resolve_checkpoint
-
     if not p.exists():
         raise FileNotFoundError(f"{p}: no such run or model directory")
     step = resolve_checkpoint(p)

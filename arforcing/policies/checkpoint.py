@@ -95,7 +95,7 @@ def read_policy_config(directory: str | Path) -> PolicyConfig:
 
 def resolve_policy_dir(path: str | Path) -> Path:
     """A directory with a policy config.json: `path` itself, or a training run's latest checkpoint."""
-    from arforcing.training.checkpoint import resolve_checkpoint
+    from arforcing.assemble import resolve_checkpoint
 
     p = Path(path)
     if (p / "config.json").is_file():

@@ -29,7 +29,6 @@ from __future__ import annotations
 import errno
 import json
 import os
-import re
 import shutil
 from contextlib import contextmanager
 from pathlib import Path
@@ -39,17 +38,12 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file
 
+# the names of a run's checkpoint directories and how a path finds one: read by `assemble.open_weights` too
+from arforcing.assemble import STEP_DIR, complete_checkpoints, resolve_checkpoint, step_dir_name  # noqa: F401
 from arforcing.models.checkpoint import CheckpointError
 from arforcing.utils.digest import CHECKPOINT_HINT, DigestRecord, file_record, verify_weights
 from arforcing.utils.digest import sha256_file  # noqa: F401  (the digest of every checkpoint file)
 from arforcing.utils.io import DiskFullError, atomic_save_safetensors, atomic_write_json, atomic_write_text
-
-STEP_DIR = re.compile(r"^step_(\d{8})$")
-
-
-def step_dir_name(step: int) -> str:
-    return f"step_{step:08d}"
-
 
 def save_tensors(path: Path, tensors: dict[str, torch.Tensor]) -> None:
     atomic_save_safetensors(path, {k: v.detach().contiguous().cpu() for k, v in tensors.items()})
@@ -98,35 +92,6 @@ def verify_checkpoint(ckpt_dir: Path, state: dict[str, Any] | None = None) -> No
             raise CheckpointError(f"{path}: listed in {manifest} but missing")
         verify_weights(path, DigestRecord(manifest, sha256=want.get("sha256"), bytes=want.get("bytes"),
                                           hint=CHECKPOINT_HINT))
-
-
-def complete_checkpoints(ckpt_root: Path) -> list[tuple[int, Path]]:
-    """(step, dir) of every complete numbered checkpoint, oldest first."""
-    if not ckpt_root.is_dir():
-        return []
-    found = []
-    for entry in ckpt_root.iterdir():
-        m = STEP_DIR.match(entry.name)
-        if m and entry.is_dir() and (entry / "state.json").is_file():
-            found.append((int(m.group(1)), entry))
-    return sorted(found)
-
-
-def resolve_checkpoint(path: str | Path) -> Path:
-    """A checkpoint directory from: a run dir, its checkpoints/ dir, `latest` or a step dir."""
-    p = Path(path)
-    if (p / "state.json").is_file():
-        return p
-    for root in (p / "checkpoints", p):
-        latest = root / "latest"
-        if latest.exists() and (latest / "state.json").is_file():
-            # the step directory `latest` points to, in the caller's form (relative stays relative:
-            # results recorded from a fresh and from a resumed run then name the same path)
-            return root / os.readlink(latest) if latest.is_symlink() else latest
-        found = complete_checkpoints(root)
-        if found:
-            return found[-1][1]
-    raise FileNotFoundError(f"no complete checkpoint under {p} (expected state.json, checkpoints/latest or step_*)")
 
 
 def find_resume_checkpoint(ckpt_root: Path) -> Path | None:
