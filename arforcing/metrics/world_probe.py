@@ -22,6 +22,7 @@ import torch
 from arforcing.data.actions import step_actions
 from arforcing.data.format import DatasetPaths, load_trajectory, read_split
 from arforcing.data.images import load_frames
+from arforcing.data.mean_frame import pooled_mean_frame
 from arforcing.data.registry import get_dataset
 from arforcing.metrics.pixel import dequantize, psnr, quantize
 from arforcing.metrics.world_metrics import ACTION_ERROR, SET_METRICS, WorldMetrics, set_distances
@@ -69,8 +70,6 @@ def probe_world_metrics(wm: WorldMetrics, root, dataset: str, steps: Sequence[in
     observations; the set distances compare each stream's frames with the true frames of the same
     observations, as the visual evaluation does.
     """
-    from arforcing.evaluation.baselines import pooled_mean_frame
-
     wm.check_world(root, splits_dir)
     spec, s, stride = get_dataset(dataset, root=root), wm.image_size, wm.stride
     steps = sorted(int(k) for k in steps)

@@ -327,7 +327,7 @@ def test_conditioning_matches_nwm_reference_vectors(tmp_path, fixtures_dir):
 
 def test_mean_frame_pooled_from_training_datasets(dataset, tmp_path):
     """A zero-shot dataset's mean_frame comes from other datasets' train splits, weighted by frames."""
-    from arforcing.evaluation.baselines import pooled_mean_frame
+    from arforcing.data.mean_frame import pooled_mean_frame
 
     other = "tinyworld_b"
     register_dataset(DatasetSpec(name=other, metric_waypoint_spacing=0.5), root=dataset)
