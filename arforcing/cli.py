@@ -21,10 +21,7 @@ import sys
 import traceback
 
 from arforcing import __version__, commands
-
-
-class CLIError(Exception):
-    """An error meant for the user: printed without a traceback, exit code 2."""
+from arforcing.commands import CLIError
 
 
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2

@@ -88,7 +88,7 @@ def _show(args: argparse.Namespace) -> int:
 
 
 def _miniworld(args: argparse.Namespace) -> int:
-    from arforcing.cli import CLIError
+    from arforcing.commands import CLIError
     from arforcing.world.miniworld_backend import generate_miniworld
 
     try:
