@@ -201,11 +201,22 @@ def command_line(args: argparse.Namespace, name: str) -> str:
     return " ".join(shlex.quote(p) for p in parts)
 
 
+def apply_protocol_to_args(args: argparse.Namespace, command: str):
+    """Resolve `args.protocol` / `args.device` and write the settings back into `args` (so the
+    recorded command line spells them out). Returns the `ResolvedProtocol`."""
+    from arforcing.evaluation.protocols import DEFAULTS, resolve_device, resolve_protocol
+
+    args.device = resolve_device(args.device)
+    given = {k: getattr(args, k, None) for k in DEFAULTS[command]}
+    resolved = resolve_protocol(getattr(args, "protocol", None), command, given, args.device)
+    for key, value in resolved.settings.items():
+        setattr(args, key, value)
+    return resolved
+
+
 def _resolve_protocol(args: argparse.Namespace, command: str):
     """`--protocol` / `--device auto` resolved into `args` (before anything reads them), printed."""
-    from arforcing.evaluation.protocols import apply_to_args
-
-    resolved = apply_to_args(args, command)
+    resolved = apply_protocol_to_args(args, command)
     print(resolved.describe())
     return resolved
 

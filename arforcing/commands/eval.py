@@ -121,14 +121,14 @@ def _register_compare(sub) -> None:
 
 def run_visual(args: argparse.Namespace) -> int:
     from arforcing.evaluation.baselines import parse_baselines
-    from arforcing.commands._eval_plan import context_update_of, set_threads
-    from arforcing.evaluation.protocols import ProtocolPredictor, apply_to_args
+    from arforcing.commands._eval_plan import apply_protocol_to_args, context_update_of, set_threads
+    from arforcing.evaluation.protocols import ProtocolPredictor
     from arforcing.evaluation.visual import VisualEvalConfig, run_visual_eval
     from arforcing.evaluation.world_model import CheckpointPredictor, load_world_model
     from arforcing.metrics import MetricWeights, parse_metric_names
 
     set_threads(args.threads)
-    protocol = apply_to_args(args, "visual")
+    protocol = apply_protocol_to_args(args, "visual")
     print(protocol.describe())
     metrics = parse_metric_names(args.metrics)  # cheap checks first: nothing is loaded yet
     baselines = parse_baselines(args.baselines)

@@ -19,7 +19,6 @@ what was overridden, are printed and recorded with the model's identity in the o
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 from dataclasses import dataclass, field, replace
 from typing import Any, Callable
@@ -98,18 +97,6 @@ def resolve_protocol(name: str | None, command: str, given: dict[str, Any], devi
         settings["precision"] = "fp32"
         notes.append(f"bf16 autocast runs on CUDA only, so fp32 on {device}")
     return ResolvedProtocol(name or "default", command, str(device), settings, overridden, tuple(notes))
-
-
-def apply_to_args(args: argparse.Namespace, command: str) -> ResolvedProtocol:
-    """Resolve `args.protocol` / `args.device` and write the settings back into `args` (so the
-    recorded command line spells them out). Returns the resolution."""
-    args.device = resolve_device(args.device)
-    keys = DEFAULTS[command]
-    given = {k: getattr(args, k, None) for k in keys}
-    resolved = resolve_protocol(getattr(args, "protocol", None), command, given, args.device)
-    for key, value in resolved.settings.items():
-        setattr(args, key, value)
-    return resolved
 
 
 def autocast_context(precision: str, device: str):

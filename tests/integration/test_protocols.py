@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from arforcing.cli import build_parser, main
-from arforcing.evaluation.protocols import apply_to_args, resolve_device, resolve_protocol, under_autocast
+from arforcing.commands._eval_plan import apply_protocol_to_args
+from arforcing.evaluation.protocols import resolve_device, resolve_protocol, under_autocast
 
 NWM_VISUAL = {"sampler": "ddpm", "steps": "250", "actions": "nwm_compat", "pixel_roundtrip": True,
               "clip_denoised": False, "goals_per_obs": 1, "precision": "bf16"}
@@ -38,7 +39,7 @@ def test_cli_args_resolve_and_device_auto():
     base = ["--checkpoint", "c", "--data", "d", "--dataset", "recon", "--out", "o"]
     args = parser.parse_args(["eval", "visual", *base, "--protocol", "nwm"])
     assert args.device == "auto"
-    resolved = apply_to_args(args, "visual")
+    resolved = apply_protocol_to_args(args, "visual")
     want_device = "cuda" if torch.cuda.is_available() else "cpu"
     assert args.device == resolved.device == want_device == resolve_device("auto")
     assert (args.sampler, args.steps, args.actions, args.pixel_roundtrip, args.goals_per_obs) == (
@@ -46,10 +47,10 @@ def test_cli_args_resolve_and_device_auto():
     for cmd in ("plan", "closed-loop"):
         a = parser.parse_args(["eval", cmd, *base, "--protocol", "nwm", "--candidates", "8"])
         assert a.device == "auto"
-        apply_to_args(a, cmd)
+        apply_protocol_to_args(a, cmd)
         assert (a.sampler, a.steps, a.candidates, a.elites, a.repeats) == ("ddpm", "250", 8, 5, 3)
     plain = parser.parse_args(["eval", "plan", *base])
-    apply_to_args(plain, "plan")
+    apply_protocol_to_args(plain, "plan")
     assert (plain.sampler, plain.steps, plain.param, plain.precision) == ("ddim", "10", "nwm", "fp32")
 
 
