@@ -51,7 +51,7 @@ def missing_web_modules() -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from arforcing.cli import CLIError
+    from arforcing.commands import CLIError
 
     missing = missing_web_modules()
     if missing:  # before any model loads: say at once what to install
