@@ -7,20 +7,27 @@ whose rollout of each proposal ends closest to the goal under the planning cost)
 each policy drives the simulator itself, on the episodes and goal distances of the arms' closed loop.
 Both stages are resumable like every other (policy runs resume from their checkpoints; the
 planning evaluations from their shards).
+
+`train_world_policies` and `evaluate_world_policies` are the same two steps for any embedded world
+(docs/policies.md, "Library calls").
 """
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from arforcing.demo.profiles import DemoProfile
+
+if TYPE_CHECKING:
+    from arforcing.evaluation.planning_data import PlanningModel
+    from arforcing.policies.train import PolicyTrainResult
+    from arforcing.policies.train_config import PolicyTrainConfig
 
 
 def train_policies(p: DemoProfile, root: Path, out: Path, train_envs: list[str], *, progress: bool) -> tuple[dict, list]:
     """OUT/gnm and OUT/nomad, each a `policy train` run of `eval.policy_steps` steps."""
-    from arforcing.policies.train import train_world_policies
-
     steps = p.eval.policy_steps
     results = train_world_policies(root, out, datasets=list(train_envs), steps={"gnm": steps, "nomad": steps},
                                    seed=0, device="cpu", progress=progress, threads=p.train.num_threads)
@@ -31,7 +38,6 @@ def evaluate_policies(p: DemoProfile, root: Path, policies_dir: Path, world_mode
                       datasets: list[str], cost: str, *, progress: bool) -> tuple[dict, list]:
     """Planning JSONs of the policy rows for every environment: {dataset: {row: file relative to OUT}}."""
     from arforcing.evaluation.planning import planning_model
-    from arforcing.evaluation.policy_planning import evaluate_world_policies
 
     e = p.eval
     steps = int(e.plan_steps) if str(e.plan_steps).isdigit() else e.plan_steps
@@ -50,7 +56,6 @@ def _closed_loop(p: DemoProfile, root: Path, policies_dir: Path, out: Path, data
                  progress: bool) -> dict[str, dict[str, str]]:
     """{dataset: {GNM / NoMaD: closed-loop JSON relative to OUT}}: each policy driving the simulator."""
     from arforcing.evaluation.closed_loop import ClosedLoopConfig
-    from arforcing.evaluation.policy_planning import evaluate_world_policies_closed_loop
 
     e = p.eval
     if e.closed_loop_episodes <= 0 or not e.closed_loop_goals_s:
@@ -72,3 +77,112 @@ def policy_rows(out: Path, files: dict[str, dict[str, str]]) -> dict:
             data = json.loads((out / rel).read_text())
             table.setdefault(dataset, {})[row] = data["horizons"]
     return table
+
+
+def world_training_envs(root: str | Path) -> list[str]:
+    """The training environments of an embedded world (ROOT/world/manifest.json, role "train")."""
+    manifest = Path(root) / "world" / "manifest.json"
+    if not manifest.is_file():
+        raise FileNotFoundError(f"{manifest}: not an embedded world (run `arforcing world generate`)")
+    envs = json.loads(manifest.read_text())["envs"]
+    names = [name for name, env in envs.items() if env.get("role") == "train"]
+    if not names:
+        raise ValueError(f"{manifest}: no environment with role 'train'")
+    return names
+
+
+def world_policy_config(kind: str, root: str | Path, datasets: list[str], *, steps: int, batch_size: int = 32,
+                        seed: int = 0, device: str = "auto", progress: bool = False, threads: int = 0
+                        ) -> PolicyTrainConfig:
+    """The CPU-sized GNM or NoMaD run of configs/policies/<kind>_world.yaml on `datasets` under `root`."""
+    from arforcing.policies.train_config import policy_train_config_from_dict
+
+    if kind == "gnm":
+        loss = {"alpha": 0.5, "min_action": 2, "max_action": 10}
+        optim = {"optimizer": "adam", "lr": 7e-4, "betas": [0.9, 0.98]}
+    elif kind == "nomad":
+        loss = {"alpha": 1e-4, "min_action": 3, "max_action": 20, "goal_mask_prob": 0.5}
+        # 10x the published 1e-4: a CPU run has ~1e3 steps, not the published run's ~1e5 (docs/policies.md,
+        # "Learning rate")
+        optim = {"optimizer": "adamw", "lr": 1e-3, "betas": [0.9, 0.999], "weight_decay": 0.01,
+                 "schedule": "cosine", "warmup_steps": min(100, steps // 10)}
+    else:
+        raise ValueError(f"policy kind {kind!r}: expected gnm or nomad")
+    return policy_train_config_from_dict({
+        "policy": {"size": f"{kind}-cpu"}, "data": {"root": str(root), "datasets": list(datasets), "split": "train"},
+        "loss": loss, "optim": optim, "ema": {"decay": 0.999, "warmup": True},
+        "train": {"max_steps": steps, "batch_size": batch_size, "seed": seed, "device": device,
+                  "num_threads": threads},
+        "checkpoint": {"every": max(1, min(250, steps))}, "log": {"progress": progress}})
+
+
+def train_world_policies(root: str | Path, out_dir: str | Path, *, datasets: list[str] | None = None,
+                         steps: dict[str, int] | None = None, batch_size: int = 32, seed: int = 0,
+                         device: str = "auto", progress: bool = False, threads: int = 0
+                         ) -> dict[str, PolicyTrainResult]:
+    """Train (or resume) a CPU-sized GNM and NoMaD on the world's training environments:
+    OUT/gnm and OUT/nomad, each a `policy train` run. `steps` per kind (default 3000 each)."""
+    from arforcing.policies.train import train_policy
+
+    datasets = datasets or world_training_envs(root)
+    steps = {"gnm": 3000, "nomad": 3000, **(steps or {})}
+    return {kind: train_policy(world_policy_config(kind, root, datasets, steps=steps[kind], batch_size=batch_size,
+                                                   seed=seed, device=device, progress=progress, threads=threads),
+                               Path(out_dir) / kind)
+            for kind in ("gnm", "nomad")}
+
+
+POLICY_LABELS = {"gnm": "GNM", "nomad": "NoMaD"}  # the rows of the paper's planning table
+
+
+def evaluate_world_policies_closed_loop(policies: dict[str, str | Path], root: str | Path, datasets: list[str],
+                                        out_dir: str | Path, cfg, *, device: str = "cpu", progress: bool = False,
+                                        command: str = "arforcing") -> dict[str, dict[str, Path]]:
+    """Closed-loop JSONs of each policy driving the simulator, for each dataset: {dataset: {"GNM": path, ...}}.
+    Output under OUT/<dataset>/<kind>_closed_loop/ (resumable like every closed-loop run)."""
+    from arforcing.evaluation.policy_planning import PolicyPlanner, evaluate_policy_closed_loop
+
+    out: dict[str, dict[str, Path]] = {}
+    for kind, path in policies.items():
+        planner = PolicyPlanner(path, device=device)
+        for dataset in datasets:
+            where = Path(out_dir) / dataset / f"{kind}_closed_loop"
+            evaluate_policy_closed_loop(planner, root, dataset, where, cfg, progress=progress,
+                                        command=f"{command} (closed loop {POLICY_LABELS[kind]} {dataset})")
+            out.setdefault(dataset, {})[POLICY_LABELS[kind]] = where / f"closed_loop_{dataset}.json"
+    return out
+
+
+def evaluate_world_policies(
+    policies: dict[str, str | Path], root: str | Path, datasets: list[str], out_dir: str | Path, *,
+    world_model: PlanningModel | None = None, samples: tuple[int, ...] = (16, 32), cost: str = "latent",
+    repeats: int = 3, max_batch: int | None = None, seed: int = 0, limit: int | None = None,
+    split: str = "test", device: str = "cpu", alexnet_weights: str | None = None, progress: bool = False,
+) -> dict[str, dict[str, Path]]:
+    """Planning JSONs of the policy rows of the 2 s table for each dataset:
+    {dataset: {"GNM": path, "NoMaD": path, "NWM + NoMaD x16": path, ...}}.
+
+    `policies` maps "gnm" / "nomad" to a run or policy dir (either may be absent); the proposal
+    rows need `world_model` (e.g. `evaluation.planning.planning_model(checkpoint, ...)`) and a
+    NoMaD. Output under OUT/<dataset>/<row>/ (resumable like every planning run)."""
+    from arforcing.evaluation.policy_planning import PolicyPlanner, evaluate_policy_plan
+
+    loaded = {kind: PolicyPlanner(path, device=device) for kind, path in policies.items()}
+    common = dict(cost=cost, repeats=repeats, max_batch=max_batch, seed=seed, limit=limit, split=split,
+                  alexnet_weights=alexnet_weights, progress=progress)
+    out: dict[str, dict[str, Path]] = {}
+    for dataset in datasets:
+        rows: dict[str, Path] = {}
+        for kind, planner in loaded.items():
+            label = POLICY_LABELS[kind]
+            where = Path(out_dir) / dataset / kind
+            (file,) = evaluate_policy_plan(planner, root, dataset, where, **common)
+            rows[label] = where / file
+        if world_model is not None and "nomad" in loaded and samples:
+            where = Path(out_dir) / dataset / "nomad_proposals"
+            evaluate_policy_plan(loaded["nomad"], root, dataset, where, world_model=world_model, samples=samples,
+                                 **common)
+            for n in samples:
+                rows[f"NWM + NoMaD x{n}"] = where / f"plan_{dataset}_x{n}.json"
+        out[dataset] = rows
+    return out

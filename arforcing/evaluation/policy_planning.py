@@ -227,64 +227,10 @@ def evaluate_policy_plan(
         atomic_write_json(Path(out_dir) / file, doc)
     return results
 
+
 def evaluate_policy_closed_loop(policy: PolicyPlanner, root: str | Path, dataset: str, out_dir: str | Path, cfg, **kw
                                 ) -> dict:
     """Closed loop in the embedded world with the policy driving (`closed_loop.evaluate_closed_loop`)."""
     from arforcing.evaluation.closed_loop import evaluate_closed_loop
 
     return evaluate_closed_loop(None, root, dataset, out_dir, cfg, driver=policy, **kw)
-
-
-POLICY_LABELS = {"gnm": "GNM", "nomad": "NoMaD"}  # the rows of the paper's planning table
-
-
-def evaluate_world_policies_closed_loop(policies: dict[str, str | Path], root: str | Path, datasets: list[str],
-                                        out_dir: str | Path, cfg, *, device: str = "cpu", progress: bool = False,
-                                        command: str = "arforcing") -> dict[str, dict[str, Path]]:
-    """Closed-loop JSONs of each policy driving the simulator, for each dataset: {dataset: {"GNM": path, ...}}.
-    Output under OUT/<dataset>/<kind>_closed_loop/ (resumable like every closed-loop run)."""
-    out: dict[str, dict[str, Path]] = {}
-    for kind, path in policies.items():
-        planner = PolicyPlanner(path, device=device)
-        for dataset in datasets:
-            where = Path(out_dir) / dataset / f"{kind}_closed_loop"
-            evaluate_policy_closed_loop(planner, root, dataset, where, cfg, progress=progress,
-                                        command=f"{command} (closed loop {POLICY_LABELS[kind]} {dataset})")
-            out.setdefault(dataset, {})[POLICY_LABELS[kind]] = where / f"closed_loop_{dataset}.json"
-    return out
-
-
-def evaluate_world_policies(
-    policies: dict[str, str | Path], root: str | Path, datasets: list[str], out_dir: str | Path, *,
-    world_model: PlanningModel | None = None, samples: tuple[int, ...] = (16, 32), cost: str = "latent",
-    repeats: int = 3, max_batch: int | None = None, seed: int = 0, limit: int | None = None,
-    split: str = "test", device: str = "cpu", alexnet_weights: str | None = None, progress: bool = False,
-) -> dict[str, dict[str, Path]]:
-    """Planning JSONs of the policy rows of the 2 s table for each dataset:
-    {dataset: {"GNM": path, "NoMaD": path, "NWM + NoMaD x16": path, ...}}.
-
-    `policies` maps "gnm" / "nomad" to a run or policy dir (either may be absent); the proposal
-    rows need `world_model` (e.g. `evaluation.planning.planning_model(checkpoint, ...)`) and a
-    NoMaD. Output under OUT/<dataset>/<row>/ (resumable like every planning run)."""
-    loaded = {kind: PolicyPlanner(path, device=device) for kind, path in policies.items()}
-    common = dict(cost=cost, repeats=repeats, max_batch=max_batch, seed=seed, limit=limit, split=split,
-                  alexnet_weights=alexnet_weights, progress=progress)
-    out: dict[str, dict[str, Path]] = {}
-    for dataset in datasets:
-        rows: dict[str, Path] = {}
-        for kind, planner in loaded.items():
-            label = POLICY_LABELS[kind]
-            where = Path(out_dir) / dataset / kind
-            (file,) = evaluate_policy_plan(planner, root, dataset, where, **common)
-            rows[label] = where / file
-        if world_model is not None and "nomad" in loaded and samples:
-            where = Path(out_dir) / dataset / "nomad_proposals"
-            evaluate_policy_plan(loaded["nomad"], root, dataset, where, world_model=world_model, samples=samples,
-                                 **common)
-            for n in samples:
-                rows[f"NWM + NoMaD x{n}"] = where / f"plan_{dataset}_x{n}.json"
-        out[dataset] = rows
-    return out
-
-
-# ------------------------------------------------------------------------------ command line

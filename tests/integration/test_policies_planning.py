@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from arforcing.data.registry import get_dataset
+from arforcing.demo.policies import evaluate_world_policies
 from arforcing.evaluation import policy_planning as pp
 from arforcing.evaluation.planning_data import PlanningModel
 from arforcing.planning.parameterization import proposal_actions
@@ -143,8 +144,8 @@ def test_cli_closed_loop_policy(smoke_world, policies, tmp_path, capsys):
 
 
 def test_evaluate_world_policies_rows(smoke_world, policies, tmp_path):
-    rows = pp.evaluate_world_policies(dict(policies), smoke_world, [DATASET], tmp_path,
-                                      world_model=_forward_sum_model(), samples=(2, 3), limit=2)
+    rows = evaluate_world_policies(dict(policies), smoke_world, [DATASET], tmp_path,
+                                   world_model=_forward_sum_model(), samples=(2, 3), limit=2)
     assert list(rows[DATASET]) == ["GNM", "NoMaD", "NWM + NoMaD x2", "NWM + NoMaD x3"]
     for label, path in rows[DATASET].items():
         doc = json.loads(path.read_text())

@@ -102,7 +102,7 @@ def test_cli_train_and_import(smoke_world, tmp_path, capsys):
 
 
 def test_world_policy_configs_match_the_files(smoke_world):
-    from arforcing.policies.train import world_policy_config, world_training_envs
+    from arforcing.demo.policies import world_policy_config, world_training_envs
     from arforcing.policies.train_config import load_policy_train_config
 
     assert world_training_envs(smoke_world) == [DATASET]
