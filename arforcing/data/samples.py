@@ -14,8 +14,6 @@ Training
 - `ARWindowSamples`: K context frames + the next L frames with per-step actions (pose of frame
   k in frame k-1, normalised like training; `actions.step_actions`) and rel_t = 1/128.
   Item: `x_cond (K,...)`, `x_target (L,...)`, `y (L,3)`, `rel_t (L,)`, `traj_index`, `curr_time`.
-Evaluation / planning (entries of an NWM index file, `(traj_name, curr_time, min_goal, max_goal)`)
-- `EvalTimeSamples`, `EvalRolloutSamples`, `PlanningSamples` (see each class).
 
 Randomness is a function of (seed, dataset name, epoch, index) only; `set_epoch(e)` selects
 the epoch, so a resumed run draws exactly the same samples. All floats are float32, integers int64.
@@ -23,7 +21,6 @@ the epoch, so a resumed run draws exactly the same samples. All floats are float
 
 from __future__ import annotations
 
-import os
 import sys
 import zlib
 from typing import Callable, NamedTuple, Sequence
@@ -33,7 +30,7 @@ import torch
 from torch.utils.data import ConcatDataset, Dataset
 
 from arforcing.data import actions
-from arforcing.data.format import DataFormatError, EvalEntry, read_eval_index
+from arforcing.data.format import DataFormatError
 from arforcing.data.registry import DatasetSpec
 
 
@@ -221,154 +218,3 @@ class ConcatSamples(ConcatDataset):
         for d in self.datasets:
             if hasattr(d, "set_epoch"):
                 d.set_epoch(epoch)
-
-
-# --------------------------------------------------------------------------- evaluation
-class _IndexedSamples(_Samples):
-    """Samples from an eval index; entries must leave `horizon` frames after curr_time."""
-
-    def __init__(self, source, spec: DatasetSpec, entries, *, context_size: int, horizon: int, seed: int,
-                 skip_invalid: bool, log: Callable[[str], None]):
-        super().__init__(source, spec, context_size, seed)
-        where = str(entries) if isinstance(entries, (str, os.PathLike)) else "eval index"
-        raw = read_eval_index(entries) if isinstance(entries, (str, os.PathLike)) else [EvalEntry(*e) for e in entries]
-        self.entries: list[EvalEntry] = []
-        self.entry_ids: list[int] = []  # position of each kept entry in the index file
-        self.names: list[str] = []
-        self._name_pos: dict[str, int] = {}
-        bad = []
-        for i, e in enumerate(raw):
-            problem = self._problem(e, horizon)
-            if problem:
-                bad.append(f"entry {i} {tuple(e)}: {problem}")
-                continue
-            if e.traj_name not in self._name_pos:
-                self._name_pos[e.traj_name] = len(self.names)
-                self.names.append(e.traj_name)
-            self.entries.append(e)
-            self.entry_ids.append(i)
-        if bad:
-            msg = f"{where}: {len(bad)} of {len(raw)} entries unusable:\n  " + "\n  ".join(bad[:20])
-            if not skip_invalid:
-                raise DataFormatError(msg + "\n(pass skip_invalid / --skip-invalid to leave them out)")
-            log(f"skipped {len(bad)} of {len(raw)} entries of {where}")
-        if not self.entries:
-            raise DataFormatError(f"{where}: no usable entries")
-
-    def _problem(self, e: EvalEntry, horizon: int) -> str | None:
-        try:
-            T = self.source.n_frames(e.traj_name)
-        except (KeyError, FileNotFoundError, DataFormatError) as err:
-            return f"trajectory not available ({err})"
-        if e.curr_time < self.context_size - 1:
-            return f"curr_time {e.curr_time} leaves no room for {self.context_size} context frames"
-        if e.curr_time + horizon > T - 1:
-            return (f"needs frame {e.curr_time + horizon} (curr_time + {horizon}) but the trajectory has "
-                    f"{T} frames (0..{T - 1})")
-        return None
-
-    def __len__(self) -> int:
-        return len(self.entries)
-
-    def _ids(self, index: int, e: EvalEntry) -> dict[str, torch.Tensor]:
-        return {"entry": _i64(self.entry_ids[index]), "traj_index": _i64(self._name_pos[e.traj_name]),
-                "curr_time": _i64(e.curr_time)}
-
-
-class EvalTimeSamples(_IndexedSamples):
-    """NWM "time" evaluation: one direct prediction `k` frames ahead for each k in `horizons`.
-
-    y / rel_t are exactly the training conditioning for offset k (`actions.training_targets`).
-    Default horizons 4, 8, 16, 32, 64 frames = 1, 2, 4, 8, 16 s at 4 fps.
-    Item: `x_cond (K,...)`, `x_target (H,...)`, `y (H,3)`, `rel_t (H,)`, `offsets (H,)`, ids.
-    """
-
-    def __init__(self, source, spec: DatasetSpec, entries, *, context_size: int = 4,
-                 horizons: Sequence[int] = (4, 8, 16, 32, 64), seed: int = 0, skip_invalid: bool = False,
-                 log: Callable[[str], None] = _stderr):
-        self.horizons = np.asarray([int(k) for k in horizons], dtype=np.int64)
-        if not len(self.horizons) or self.horizons.min() < 1:
-            raise ValueError(f"horizons must be positive frame offsets, got {list(horizons)}")
-        super().__init__(source, spec, entries, context_size=context_size, horizon=int(self.horizons.max()),
-                         seed=seed, skip_invalid=skip_invalid, log=log)
-
-    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
-        e = self.entries[index]
-        targets = e.curr_time + self.horizons
-        frames = self.source.frames(e.traj_name, self._context(e.curr_time) + targets.tolist())
-        position, yaw = self._poses(e.traj_name)
-        y, rel_t = actions.training_targets(position, yaw, e.curr_time, targets, self.spec)
-        return {"x_cond": frames[: self.context_size], "x_target": frames[self.context_size :], "y": _f32(y),
-                "rel_t": _f32(rel_t), "offsets": _i64(self.horizons), **self._ids(index, e)}
-
-
-class EvalRolloutSamples(_IndexedSamples):
-    """NWM "rollout" evaluation: autoregressive steps at `fps` (4: 64 steps; 1: 16 steps of 4 frames).
-
-    Context: the K consecutive frames ending at curr_time (as NWM). Targets: frames
-    curr + stride * j, j = 1..n_steps, with stride = spec.fps / fps. Actions:
-    - `actions="step"` (default): action j = pose of frame curr+stride*j in frame curr+stride*(j-1),
-      normalised like training (`actions.step_actions`), the meaning the model was trained on;
-    - `actions="nwm_compat"`: what NWM's public rollout evaluation feeds
-      (`actions.nwm_rollout_compat_actions`; identical at step 1, different after: see there).
-    rel_t = stride / 128 for every step.
-    Item: `x_cond (K,...)`, `x_target (N,...)`, `y (N,3)`, `rel_t (N,)`, `target_times (N,)`, ids.
-    """
-
-    ACTION_MODES = ("step", "nwm_compat")
-
-    def __init__(self, source, spec: DatasetSpec, entries, *, fps: int = 4, n_steps: int | None = None,
-                 context_size: int = 4, actions: str = "step", horizon_frames: int = 64, seed: int = 0,
-                 skip_invalid: bool = False, log: Callable[[str], None] = _stderr):
-        if actions not in self.ACTION_MODES:
-            raise ValueError(f"rollout actions must be one of {self.ACTION_MODES}, got {actions!r}")
-        if fps < 1 or spec.fps % fps:
-            raise ValueError(f"rollout fps {fps} must divide the dataset's {spec.fps} fps")
-        self.stride = int(spec.fps // fps)
-        self.n_steps = int(n_steps) if n_steps is not None else horizon_frames // self.stride
-        if self.n_steps < 1:
-            raise ValueError(f"rollout needs >= 1 step, got n_steps={self.n_steps}")
-        self.action_mode = actions
-        super().__init__(source, spec, entries, context_size=context_size, horizon=self.n_steps * self.stride,
-                         seed=seed, skip_invalid=skip_invalid, log=log)
-
-    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
-        e = self.entries[index]
-        c, s, n = e.curr_time, self.stride, self.n_steps
-        targets = c + s * np.arange(1, n + 1)
-        frames = self.source.frames(e.traj_name, self._context(c) + targets.tolist())
-        position, yaw = self._poses(e.traj_name)
-        if self.action_mode == "step":
-            y = actions.step_actions(position[c : c + n * s + 1], yaw[c : c + n * s + 1], self.spec, stride=s)
-        else:
-            y = actions.nwm_rollout_compat_actions(position, yaw, c, n, s, self.spec)
-        return {"x_cond": frames[: self.context_size], "x_target": frames[self.context_size :], "y": _f32(y),
-                "rel_t": _f32(actions.relative_time(np.full(n, s))), "target_times": _i64(targets),
-                **self._ids(index, e)}
-
-
-class PlanningSamples(_IndexedSamples):
-    """Planning: context, the goal frame at curr + `goal_offset` (NWM: 8) and the ground truth path.
-
-    `gt_poses (goal_offset, 3)`: poses of frames curr+1..curr+goal_offset in the current frame,
-    x/y in spacing units (not min-max normalised), yaw difference wrapped (`actions.relative_poses`);
-    the last row is the goal pose.
-    Item: `x_cond (K,...)`, `x_goal (C,H,W)`, `gt_poses (P,3)`, `goal_pose (3,)`, ids.
-    """
-
-    def __init__(self, source, spec: DatasetSpec, entries, *, goal_offset: int = 8, context_size: int = 4,
-                 seed: int = 0, skip_invalid: bool = False, log: Callable[[str], None] = _stderr):
-        if goal_offset < 1:
-            raise ValueError(f"goal_offset must be >= 1, got {goal_offset}")
-        self.goal_offset = int(goal_offset)
-        super().__init__(source, spec, entries, context_size=context_size, horizon=self.goal_offset, seed=seed,
-                         skip_invalid=skip_invalid, log=log)
-
-    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
-        e = self.entries[index]
-        c, P = e.curr_time, self.goal_offset
-        frames = self.source.frames(e.traj_name, self._context(c) + [c + P])
-        position, yaw = self._poses(e.traj_name)
-        gt = actions.relative_poses(position, yaw, c, np.arange(c + 1, c + P + 1), self.spec.metric_waypoint_spacing)
-        return {"x_cond": frames[: self.context_size], "x_goal": frames[self.context_size], "gt_poses": _f32(gt),
-                "goal_pose": _f32(gt[-1]), **self._ids(index, e)}

@@ -1,4 +1,4 @@
-"""Sample builders over frame sources: determinism, NWM's goal sampling, y / rel_t, eval indices."""
+"""Sample builders over frame sources: determinism, NWM's goal sampling, y / rel_t, the JPEG source."""
 
 from __future__ import annotations
 
@@ -7,20 +7,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from safetensors.numpy import load_file
 from torch.utils.data import DataLoader
 
 from arforcing.data import actions
-from arforcing.data.format import DataFormatError, DatasetPaths, Trajectory, write_eval_index, write_trajectory
+from arforcing.data.format import DataFormatError, DatasetPaths, Trajectory, write_trajectory
 from arforcing.data.images import load_frame
 from arforcing.data.registry import get_dataset
 from arforcing.data.samples import (
     ARWindowSamples,
     ConcatSamples,
-    EvalRolloutSamples,
-    EvalTimeSamples,
     ParallelSamples,
-    PlanningSamples,
     enumerate_samples,
 )
 from arforcing.data.sources import FrameSource, ImageFrameSource
@@ -182,69 +178,6 @@ def test_ar_window_per_step_actions(source):
             assert torch.allclose(item["y"][j].double(), torch.from_numpy(y[0]), atol=1e-6)
         assert torch.equal(item["rel_t"], torch.full((16,), 1 / 128))
         assert ds[i]["y"].equal(item["y"])
-
-
-# --------------------------------------------------------------------------- eval / planning
-@pytest.fixture
-def nwm_source(fixtures_dir):
-    ref = load_file(str(fixtures_dir / "nwm_data" / "data_actions.safetensors"))
-    src = ArraySource({"ref": 80}, poses={"ref": (ref["traj.position"], ref["traj.yaw"])})
-    return src, ref
-
-
-def test_eval_time_reproduces_nwm_time_actions(nwm_source):
-    src, ref = nwm_source
-    ds = EvalTimeSamples(src, SPEC, [("ref", 3, -3, 64)], horizons=(4, 8, 16, 32, 64))
-    item = ds[0]
-    assert item["x_target"].shape == (5, 1, 2, 2) and _frame_ids(item["x_target"]) == [7, 11, 19, 35, 67]
-    for row, secs in enumerate((1, 2, 4, 8, 16)):
-        assert np.allclose(item["y"][row].numpy(), ref[f"eval.time.y_{secs}s"][0], atol=1e-6)
-        assert item["rel_t"][row].item() == pytest.approx(float(ref[f"eval.time.rel_t_{secs}s"][0]))
-
-
-def test_eval_rollout_modes(nwm_source):
-    src, ref = nwm_source
-    for fps, steps in ((4, 64), (1, 16)):
-        compat = EvalRolloutSamples(src, SPEC, [("ref", 3, -3, 64)], fps=fps, actions="nwm_compat")[0]
-        assert compat["y"].shape == (steps, 3)
-        assert np.allclose(compat["y"].numpy(), ref[f"eval.rollout_{fps}fps.y_per_step"], atol=1e-6)
-        assert torch.allclose(compat["rel_t"], torch.full((steps,), float(ref[f"eval.rollout_{fps}fps.rel_t"][0])))
-        step = EvalRolloutSamples(src, SPEC, [("ref", 3, -3, 64)], fps=fps)[0]
-        stride = 4 // fps
-        assert _frame_ids(step["x_cond"]) == [0, 1, 2, 3]
-        assert _frame_ids(step["x_target"]) == [3 + stride * j for j in range(1, steps + 1)]
-        traj = src.trajectory("ref")
-        for j in range(steps):
-            y, _ = actions.training_targets(traj.position, traj.yaw, 3 + stride * j, [3 + stride * (j + 1)], SPEC)
-            assert np.allclose(step["y"][j].numpy(), y[0], atol=1e-6)
-        assert torch.allclose(step["y"][0], compat["y"][0], atol=1e-6)  # the conventions agree at step 1 only
-        assert not torch.allclose(step["y"][1:], compat["y"][1:], atol=1e-3)
-
-
-def test_eval_index_bad_entries_named_or_skipped(nwm_source, tmp_path):
-    src, _ = nwm_source
-    index = tmp_path / "rollout.pkl"
-    write_eval_index(index, [("ref", 3, -3, 64), ("ref", 20, -20, 59), ("ghost", 5, -5, 64), ("ref", 1, -1, 64)])
-    with pytest.raises(DataFormatError) as info:
-        EvalRolloutSamples(src, SPEC, index)
-    msg = str(info.value)
-    assert str(index) in msg and "3 of 4 entries" in msg
-    assert "needs frame 84" in msg and "'ghost'" in msg and "context frames" in msg
-    logged = []
-    ds = EvalRolloutSamples(src, SPEC, index, skip_invalid=True, log=logged.append)
-    assert len(ds) == 1 and ds[0]["entry"].item() == 0 and "skipped 3 of 4" in logged[0]
-
-
-def test_planning_samples(nwm_source):
-    src, _ = nwm_source
-    ds = PlanningSamples(src, SPEC, [("ref", 10, -10, 64)])
-    item = ds[0]
-    traj = src.trajectory("ref")
-    assert _frame_ids(item["x_cond"]) == [7, 8, 9, 10] and _frame_ids(item["x_goal"][None]) == [18]
-    expected = actions.relative_poses(traj.position, traj.yaw, 10, np.arange(11, 19), SPEC.metric_waypoint_spacing)
-    assert item["gt_poses"].shape == (8, 3)
-    assert torch.equal(item["gt_poses"], torch.from_numpy(expected).float())
-    assert torch.equal(item["goal_pose"], item["gt_poses"][-1])
 
 
 # --------------------------------------------------------------------------- JPEG source
