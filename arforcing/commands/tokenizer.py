@@ -42,7 +42,7 @@ def register(subparsers) -> None:
     tr.add_argument("--l1-weight", type=float, default=1.0)
     tr.add_argument("--mse-weight", type=float, default=1.0)
     tr.add_argument("--edge-weight", type=float, default=0.5,
-                    help="L1 on image gradients, a cheap perceptual term (measured +0.17 dB PSNR at 500 steps)")
+                    help="L1 on image gradients, a cheap perceptual term (its measured effect: benchmarks/RESULTS.md)")
     tr.add_argument("--max-frames", type=int, default=20000, help="training frames kept in memory (seeded subset)")
     tr.add_argument("--heldout-frames", type=int, default=512, help="held-out frames for the PSNR (test split)")
     tr.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")

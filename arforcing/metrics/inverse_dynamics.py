@@ -66,7 +66,7 @@ class FrameEncoder(nn.Module):
     def __init__(self, channels: tuple[int, int]):
         super().__init__()
         c1, c2 = channels
-        # a strided 4x4 first layer: full-resolution 3x3 layers cost about 1.4x the CPU time per step
+        # a strided 4x4 first layer: cheaper on a CPU than full-resolution 3x3 layers (docs/evaluation.md, IDM)
         self.stem = nn.Sequential(nn.Conv2d(3, c1, 4, stride=2, padding=1), nn.ReLU())
         self.body = nn.Sequential(_conv(c1, c2), nn.ReLU(), _conv(c2, c2, 2), nn.ReLU())
 

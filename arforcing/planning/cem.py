@@ -48,7 +48,7 @@ def rollout_predictor(
     clip_denoised: clip x̂0 to [-1, 1] in every denoising step (off = NWM's behaviour).
     update: an `arforcing.context.ContextUpdate` (default: frames enter the context as sampled).
     bf16: run the model under CUDA bf16 autocast (as NWM's planner does); returns float32 latents.
-    CUDA only; not measured on this project's machines yet (benchmarks/levers.py measures it on a GPU)."""
+    CUDA only; whether it pays is measured by benchmarks/levers.py on a GPU."""
     from arforcing.context import ContextUpdate
     from arforcing.rollout import rollout
 

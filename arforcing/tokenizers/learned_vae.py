@@ -31,8 +31,8 @@ class LearnedVAEConfig:
     """Architecture of the small VAE. Downsampling factor = 2 ** (len(block_out_channels) - 1).
 
     The cost on CPU is dominated by the full-resolution layers (the first channel count), the
-    parameter count by the last ones. The default trains at ~1 s/step (batch 16, 32 px) on a
-    loaded 2-core CPU, ~3-4x faster than (32, 64, 128); see benchmarks/RESULTS.md.
+    parameter count by the last ones. Step times of the default and of (32, 64, 128):
+    benchmarks/RESULTS.md, "`learned-vae`".
     """
 
     block_out_channels: tuple[int, ...] = (16, 32, 64)  # 0.65 M parameters, x4 downsampling

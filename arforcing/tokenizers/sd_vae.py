@@ -3,7 +3,8 @@
 NWM encodes with `vae.encode(x).latent_dist.sample() * 0.18215` and decodes with
 `vae.decode(z / 0.18215).sample` clipped to [-1, 1]; 224 px frames give 4 x 28 x 28 latents.
 `AutoencoderKLTokenizer` is the shared wrapper; `learned_vae` reuses it for our small VAE.
-diffusers is imported lazily: `from diffusers import AutoencoderKL` takes ~14 s on a loaded CPU.
+diffusers is imported lazily, when a model is built: importing it takes seconds (benchmarks/RESULTS.md,
+"CLI start-up").
 """
 
 from __future__ import annotations

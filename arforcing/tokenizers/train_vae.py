@@ -35,7 +35,7 @@ class VAETrainConfig:
     weight_decay: float = 0.0
     l1_weight: float = 1.0
     mse_weight: float = 1.0
-    edge_weight: float = 0.5  # +0.17 dB held-out PSNR at 500 steps (benchmarks/RESULTS.md)
+    edge_weight: float = 0.5  # L1 on image gradients; its effect: benchmarks/RESULTS.md, "`learned-vae`"
     kl_weight: float = 1e-4
     flip: bool = True  # random horizontal flips (mirror worlds are equally plausible frames)
     grad_clip: float = 1.0

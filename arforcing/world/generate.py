@@ -126,9 +126,9 @@ def eval_entries(name: str, n_frames: int, horizon: int, stride: int, *, fixed_g
     return out
 
 
-# Disk: JPEG q95 of the world's textures measured 0.23-0.7 bytes per pixel (96-48 px high); 0.8 is a
-# bound, and each file takes at least one 4 KiB block. Memory: ~300 MB of layouts and textures, the
-# supersampled float32 render buffers, and the poses of one trajectory (driver intermediates x4).
+# Disk: 0.8 bytes per pixel bounds the world's JPEG q95 frames (measured sizes: docs/world.md, "Presets and
+# measured cost") and each file takes at least one 4 KiB block. Memory: ~300 MB of layouts and textures,
+# the supersampled float32 render buffers, and the poses of one trajectory (driver intermediates x4).
 JPEG_BYTES_PER_PIXEL, BLOCK, BASE_RAM = 0.8, 4096, 300 * 2**20
 
 

@@ -1,7 +1,7 @@
 # The measured CPU base-model recipe for the embedded world (docs/RESULTS.md, "Action following"): CDiT-N/4
 # (patch 4, width 64, depth 2) predicting x0 (no residual on the last context frame: with one, the model barely
 # follows its actions), 32x32 pixels (64 tokens per frame), next-frame targets only with 32 distinct contexts per
-# step (NWM's multi-offset targets do not follow actions at this budget), 2,400 steps (~280 CPU-s on one thread).
+# step (NWM's multi-offset targets do not follow actions at this budget), 2,400 steps (its cost: docs/RESULTS.md).
 # Evaluate with `--steps trailing2 --clip-denoised`, as the demo does.
 base: base.yaml
 model:
