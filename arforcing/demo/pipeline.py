@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import Callable
 
@@ -57,7 +58,9 @@ def _check_run_dir(out: Path, p: DemoProfile) -> None:
     """DIR/demo.json pins the profile: resuming with another one would mix incompatible results."""
     path = out / "demo.json"
     # the number of seeds and the budgets do not change any stage's results: more seeds extend a run
-    pinned = {k: v for k, v in profile_dict(p).items() if k not in ("seeds", "budget_s", "description")}
+    # contrasts only change the summary (an input of its stage); a sampler variant adds evaluations
+    pinned = {k: v for k, v in profile_dict(p).items()
+              if k not in ("seeds", "budget_s", "description", "contrasts", "sampler_variants")}
     wanted = {"format": RUN_FORMAT, "profile": pinned, "digest": section_digest(pinned)}
     # the digest differs whenever the profile does; the profile's own fields say how
     diff = [f.removeprefix("profile.") for f in pin_fingerprint(path, wanted) if f != "digest"]
@@ -87,10 +90,25 @@ class Demo:
         return runs
 
     def eval_names(self) -> list[str]:
+        """Evaluation directories: `ARM_sSEED` (`pretrain_sSEED` for the fork point), then under each sampler
+        variant `ARM@VARIANT_sSEED` (the run ARM_sSEED evaluated with the variant's sampler)."""
         names = [n for n, _, a in self.run_names() if a is not None]
         if self.p.eval.eval_fork_point:
             names = [f"pretrain_s{s}" for s in self.pretrain_seeds()] + names
+        core = [a.name for a in self.p.arms if a.role == "core"] + ["pretrained"]
+        for v in self.p.sampler_variants:
+            seeds = self.seeds[:v.seeds] if v.seeds else self.seeds
+            names += [f"{run}@{v.name}_s{s}" for n in names if "@" not in n
+                      for run, s in [n.rsplit("_s", 1)] if int(s) in seeds and self._arm_of(n) in (v.arms or core)]
         return names
+
+    def _split(self, name: str):
+        """An evaluation name -> (its run's name, its sampler variant or None)."""
+        run, seed = name.rsplit("_s", 1)
+        if "@" not in run:
+            return name, None
+        run, variant = run.split("@", 1)
+        return f"{run}_s{seed}", next(v for v in self.p.sampler_variants if v.name == variant)
 
     def pretrain_seeds(self) -> list[int]:
         return self.seeds[:1] if self.p.shared_pretrain else self.seeds
@@ -232,14 +250,22 @@ class Demo:
         from arforcing.context import ContextUpdate
 
         eval_dir = self.out / "eval" / name
-        arm_name = self._arm_of(name)
+        run, variant = self._split(name)
+        arm_name = self._arm_of(run)
         arm = self.p.arm(arm_name) if arm_name != "pretrained" else None
         update = ContextUpdate(noise_t=arm.eval_context_noise_t if arm else 0)
         plan = not self.p.eval.plan_arms or arm_name in self.p.eval.plan_arms
-        result = evaluate_run(self.p, self.out / "runs" / name, eval_dir, self.root, self.targets(eval_horizon), seed,
-                              self.suite(), update=update, plan=plan, sampler=arm.eval_sampler if arm else "",
-                              steps=arm.eval_steps if arm else "", world_metrics=self._world_metrics_dir(),
-                              progress=self.progress,
+        p, sampler, steps = self.p, arm.eval_sampler if arm else "", arm.eval_steps if arm else ""
+        if variant is not None:  # the same run in rollout mode under the variant's sampler, no planning
+            e = p.eval
+            horizons = tuple(h for h in e.horizons_s if not variant.max_horizon_s or h <= variant.max_horizon_s)
+            p = replace(p, eval=replace(e, modes=("rollout",), horizons_s=horizons, samples=variant.samples or e.samples,
+                                        action_response_max_s=min(e.action_response_max_s or max(horizons),
+                                                                  max(horizons))))
+            plan, sampler, steps = False, variant.sampler or e.sampler, variant.steps or e.steps
+        result = evaluate_run(p, self.out / "runs" / run, eval_dir, self.root, self.targets(eval_horizon), seed,
+                              self.suite(), update=update, plan=plan, sampler=sampler, steps=steps,
+                              world_metrics=self._world_metrics_dir(), progress=self.progress,
                               command=f"arforcing demo --out {self.out} --profile {self.p.name} --seeds {self.p.seeds}")
         return result, [eval_dir / f for f in result["files"]]
 
@@ -266,13 +292,16 @@ class Demo:
         evaluated = {}
         for name in self.eval_names():
             seed = int(name.rsplit("_s", 1)[1])
-            inputs = {"eval": self.p.eval, "trained": trained[name], "world": world,
+            run, variant = self._split(name)
+            inputs = {"eval": self.p.eval, "trained": trained[run], "world": world,
                       "world_metrics": self.world_metrics}
+            if variant is not None:
+                inputs["sampler_variant"] = variant
             evaluated[name] = runner.run(f"eval_{name}", inputs,
                                          lambda n=name, s=seed: self._eval_stage(n, s, world["eval_horizon"]))
         if self.p.eval.policy_steps > 0:
             evaluated["policies"] = self._policy_stages(runner, world, trained)
-        summary_inputs = {"evaluated": evaluated, "trained": trained}
+        summary_inputs = {"evaluated": evaluated, "trained": trained, "contrasts": self.p.contrasts}
         runner.run("summary", summary_inputs,
                    lambda: self._summary_stage(trained, runner, evaluated.get("policies")))
         runner.run("report", summary_inputs, self._report_stage)
@@ -380,8 +409,9 @@ class Demo:
         labels = [f"{self._arm_of(n)} s{n.rsplit('_s', 1)[1]}" for n in names]
         # paired per-run comparisons: each run against its own seed's continued-parallel run
         # (all pairs would be quadratic in the 12 runs of `full`)
-        pairs = [(lab, f"parallel s{n.rsplit('_s', 1)[1]}") for n, lab in zip(names, labels)
-                 if self._arm_of(n) != "parallel"]
+        pairs = [(lab, f"parallel{'@' + v.name if v else ''} s{n.rsplit('_s', 1)[1]}")
+                 for n, lab in zip(names, labels) for v in [self._split(n)[1]]
+                 if self._arm_of(self._split(n)[0]) != "parallel"]
         # the training image log of every run whose schedule shows frames (AR Forcing, Self Forcing)
         logged = [n for n, _, _ in self.run_names() if (self.out / "runs" / n / "images").is_dir()]
         path = write_report([self.out / "eval" / n for n in names] + [self.out / "runs" / n for n in logged],

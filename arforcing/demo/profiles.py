@@ -162,6 +162,20 @@ class EvalSpec:
 
 
 @dataclass(frozen=True)
+class SamplerVariant:
+    """A second evaluation of trained runs under another sampler, in rollout mode, without planning: each
+    evaluated arm A becomes `A@name`, paired with the other arms under the same variant."""
+
+    name: str
+    sampler: str = ""  # "" = eval.sampler
+    steps: str = ""  # "" = eval.steps
+    samples: int = 0  # observations per environment (0 = eval.samples)
+    max_horizon_s: float = 0.0  # the horizons up to this (0 = every horizon)
+    arms: tuple[str, ...] = ()  # () = the core arms and, when evaluated, the pretrained fork point
+    seeds: int = 0  # the first N seeds (0 = every seed)
+
+
+@dataclass(frozen=True)
 class DemoProfile:
     name: str
     description: str
@@ -180,6 +194,8 @@ class DemoProfile:
     # paired differences A - B that lead the verdict, before every arm - parallel (A, B: arm names or
     # "pretrained"), e.g. AR Forcing against its ground-truth-context twin
     contrasts: tuple[tuple[str, str], ...] = ()
+    # the same runs evaluated again under other samplers (sampler sensitivity); adding one extends a run
+    sampler_variants: tuple[SamplerVariant, ...] = ()
     budget_s: dict[str, float] = field(default_factory=dict)
 
     def arm(self, name: str) -> ArmSpec:
@@ -272,6 +288,12 @@ def _typed_layer(data: dict, source: str) -> dict:
         tp = fields[key]
         if key == "arms":
             out[key] = _arms_layer(value, source)
+        elif key == "sampler_variants":
+            if not isinstance(value, list):
+                raise ConfigError(f"{source}: sampler_variants must be a list of mappings, got {value!r}")
+            out[key] = tuple(SamplerVariant(**{k: _typed_field(SamplerVariant, f"sampler_variants[{i}]", k, v, source)
+                                               for k, v in _mapping(item, f"sampler_variants[{i}]", source).items()})
+                             for i, item in enumerate(value))
         elif dataclasses.is_dataclass(tp):
             out[key] = {k: _typed_field(tp, key, k, v, source) for k, v in _mapping(value, key, source).items()}
         elif typing.get_origin(tp) is dict:
@@ -389,7 +411,7 @@ def apply_override(profile: DemoProfile, text: str) -> DemoProfile:
         new = _replace_field(arm, parts[2], value, key)
         return replace(profile, arms=tuple(new if a.name == arm.name else a for a in profile.arms))
     if len(parts) == 1:
-        if parts[0] in ("name", "description", "arms", "budget_s"):
+        if parts[0] in ("name", "description", "arms", "budget_s", "sampler_variants"):
             raise ValueError(f"profile override {text!r}: {parts[0]} cannot be overridden")
         return _replace_field(profile, parts[0], value, key)
     if len(parts) == 2:
@@ -441,6 +463,22 @@ def validate_profile(p: DemoProfile) -> None:
         if missing:
             raise ValueError(f"profile {p.name!r}: contrasts entry {list(pair)} names {missing}, which are not "
                              f"evaluated arms of the profile; arms: {names}")
+    variant_names = [v.name for v in p.sampler_variants]
+    if len(set(variant_names)) != len(variant_names):
+        raise ValueError(f"profile {p.name!r}: sampler_variants names must be unique, got {variant_names}")
+    for v in p.sampler_variants:
+        if not v.name or not v.name.replace("_", "").isalnum():
+            raise ValueError(f"sampler_variants: name {v.name!r}: expected letters, digits and underscores")
+        if v.sampler and v.sampler not in ("ddim", "ddpm", "renoise"):
+            raise ValueError(f"sampler_variants.{v.name}: sampler {v.sampler!r}, expected ddim, ddpm or renoise")
+        unknown = [n for n in v.arms if n not in names + ["pretrained"]]
+        if unknown:
+            raise ValueError(f"sampler_variants.{v.name}: arms {unknown} are not arms of the profile; arms: {names}")
+        if v.samples < 0 or v.seeds < 0 or v.max_horizon_s < 0:
+            raise ValueError(f"sampler_variants.{v.name}: samples, seeds and max_horizon_s must be >= 0")
+        if v.max_horizon_s and not any(h <= v.max_horizon_s for h in p.eval.horizons_s):
+            raise ValueError(f"sampler_variants.{v.name}: max_horizon_s {v.max_horizon_s:g} is below every horizon "
+                             f"of eval.horizons_s {list(p.eval.horizons_s)}")
     for a in p.arms:
         if a.init not in ("pretrain", "scratch"):
             raise ValueError(f"arm {a.name}: init {a.init!r}, expected pretrain or scratch")

@@ -109,9 +109,15 @@ class _Builder:
         self.runs, self.groups, self.reference, self.seed, self.n_boot = runs, env_groups, reference, seed, n_boot
         self.loaded = {(r.arm, r.seed): _load_dir(r.path) for r in runs}
         self.arms = list(dict.fromkeys(r.arm for r in runs))
-        # the paired differences: the named contrasts first (they lead the verdict), then arm - reference
-        pairs = [tuple(c) for c in contrasts if c[0] in self.arms and c[1] in self.arms]
-        pairs += [(a, reference) for a in self.arms if a != reference and reference in self.arms]
+        # the paired differences: the named contrasts first (they lead the verdict), then arm - reference;
+        # an arm evaluated under a sampler variant (`A@V`) pairs with the others under V, and with itself
+        # under the profile's sampler (the sampler's own effect)
+        base = [tuple(c) for c in contrasts] + [(a, reference) for a in self.arms if "@" not in a and a != reference]
+        variants = list(dict.fromkeys(a.split("@", 1)[1] for a in self.arms if "@" in a))
+        pairs = [(a, b) for a, b in base if a in self.arms and b in self.arms]
+        for v in variants:
+            pairs += [(f"{a}@{v}", f"{b}@{v}") for a, b in base if f"{a}@{v}" in self.arms and f"{b}@{v}" in self.arms]
+            pairs += [(a, a.split("@", 1)[0]) for a in self.arms if a.endswith(f"@{v}") and a.split("@", 1)[0] in self.arms]
         self.pairs = list(dict.fromkeys(pairs))
         self.seeds_of = {a: sorted(r.seed for r in runs if r.arm == a) for a in self.arms}
         self.absent: dict[str, str] = {}
@@ -167,34 +173,40 @@ class _Builder:
                 horizons = self._horizons(group, mode)
                 if horizons is None:
                     continue
+                # an arm under a sampler variant may stop at a shorter horizon: pairs use the common ones
+                h_of = {arm: self._horizons(group, mode, arm) or [] for arm in self.arms}
                 for metric in metrics_info:
                     if metric in self.absent:
                         entry = {"status": "absent", "reason": self.absent[metric]}
-                        for arm in self.arms:
+                        for arm in (a for a in self.arms if h_of[a]):
                             results.setdefault(arm, {}).setdefault(group, {}).setdefault(mode, {})[metric] = entry
                         continue
                     if metric not in per_sample_metrics:
-                        self._set_statistic(results, baselines, group, mode, metric, horizons)
+                        self._set_statistic(results, baselines, group, mode, metric, h_of)
                         continue
                     higher = METRICS[metric].higher_is_better
                     units_of = {arm: self._visual_units(arm, group, mode, "model", metric) for arm in self.arms}
                     for a, b in self.pairs:
-                        d = self._paired(units_of[a], units_of[b], higher) if units_of[a] and units_of[b] else None
+                        common = [h for h in h_of[a] if h in h_of[b]]
+                        if not (units_of[a] and units_of[b] and common):
+                            continue
+                        d = self._paired(_columns(units_of[a], [h_of[a].index(h) for h in common]),
+                                         _columns(units_of[b], [h_of[b].index(h) for h in common]), higher)
                         if d is not None:
                             diffs.setdefault(f"{a}-{b}", {}).setdefault(group, {}).setdefault(mode, {})[metric] = \
-                                _with_h(horizons, d)
+                                _with_h(common, d)
                     for arm in self.arms:
                         units = units_of[arm]
                         stat = self._stat(units)
                         if stat is not None:
                             results.setdefault(arm, {}).setdefault(group, {}).setdefault(mode, {})[metric] = {
-                                "status": "ok", "per_horizon": _with_h(horizons, stat)}
+                                "status": "ok", "per_horizon": _with_h(h_of[arm], stat)}
                         for base in ("copy_last", "mean_frame"):
                             b_units = self._visual_units(arm, group, mode, base, metric)
                             d = self._paired(units, b_units, higher) if b_units else None
                             if d is not None:
                                 vs_base.setdefault(f"{arm}-{base}", {}).setdefault(group, {}).setdefault(mode, {})[
-                                    metric] = _with_h(horizons, d)
+                                    metric] = _with_h(h_of[arm], d)
                     first = self.arms[0] if ref not in self.arms else ref
                     for base in ("copy_last", "mean_frame"):
                         units = self._visual_units(first, group, mode, base, metric)
@@ -203,7 +215,7 @@ class _Builder:
                         stat = self._stat(units)
                         if stat is not None:
                             baselines.setdefault(base, {}).setdefault(group, {}).setdefault(mode, {})[metric] = {
-                                "status": "ok", "per_horizon": _with_h(horizons, stat)}
+                                "status": "ok", "per_horizon": _with_h(h_of[first], stat)}
         return results, baselines, diffs, vs_base
 
     def distances(self) -> dict:
@@ -215,8 +227,8 @@ class _Builder:
         out: dict = {}
         for group, envs in self.groups.items():
             for mode in rollout_modes(self.loaded, envs):
-                horizons = self._horizons(group, mode)
                 for arm in self.arms:
+                    horizons = self._horizons(group, mode, arm) or []
                     real, fake, ctx = [], [], []
                     for s in self.seeds_of[arm]:
                         for env in envs:
@@ -235,19 +247,22 @@ class _Builder:
                     out.setdefault(group, {}).setdefault(mode, {})[arm] = rows
         return out
 
-    def _horizons(self, group: str, mode: str) -> list[float] | None:
-        for (arm, s), files in self.loaded.items():
+    def _horizons(self, group: str, mode: str, arm: str | None = None) -> list[float] | None:
+        """The horizons of `arm`'s files (any arm's when None) in this group and mode."""
+        for (a, s), files in self.loaded.items():
+            if arm is not None and a != arm:
+                continue
             for env in self.groups[group]:
                 if (env, mode) in files["visual"]:
                     return list(files["visual"][(env, mode)]["horizons_s"])
         return None
 
     def _set_statistic(self, results: dict, baselines: dict, group: str, mode: str, metric: str,
-                       horizons: list[float]) -> None:
+                       h_of: dict[str, list[float]]) -> None:
         """FID and the feature distances: statistics of a whole sample set, reported per environment and
         seed, without a CI; the baselines' from the first arm's files (they do not depend on the seed)."""
         def rows_of(arm: str, stream: str, seeds) -> list[dict] | None:
-            per_file = []
+            horizons, per_file = h_of[arm], []
             for s in seeds:
                 for env in self.groups[group]:
                     data = self.loaded[(arm, s)]["visual"].get((env, mode))
@@ -314,6 +329,11 @@ class _Builder:
         return results, diffs
 
 
+def _columns(per_seed: dict[int, dict], columns: list[int]) -> dict[int, dict]:
+    """Per-seed unit dictionaries restricted to the given horizon columns."""
+    return {s: {u: v[columns] for u, v in units.items()} for s, units in per_seed.items()}
+
+
 def _num(v) -> float:
     return float("nan") if v is None else float(v)
 
@@ -333,7 +353,9 @@ def build_summary(runs: Sequence[EvalRun], env_groups: dict[str, list[str]], *, 
     results, baselines, diffs, vs_base = b.visual()
     plan, plan_diffs = b._trajectory("plan", ("frames", "index"), PLAN_HIGHER, "frames")
     closed, closed_diffs = b._trajectory("closed_loop", ("goal_frames", "index"), CLOSED_HIGHER, "goal_frames")
-    following = action_following(b.loaded, b.seeds_of, env_groups, vs_base, seed=seed, n_boot=n_boot)
+    # the gate judges each model under the profile's sampler; sampler variants stop at shorter horizons
+    following = action_following(b.loaded, {a: v for a, v in b.seeds_of.items() if "@" not in a}, env_groups,
+                                 vs_base, seed=seed, n_boot=n_boot)
     return {
         "schema": SCHEMA,
         **(extra or {}),

@@ -44,11 +44,17 @@ def _rows_for(block: dict, group: str, mode: str, metric: str) -> list[dict] | N
 
 def _format_grid(title: str, horizons: Sequence[float], rows: list[tuple[str, list[str]]]) -> str:
     header = ["", *[f"{h:g}s" for h in horizons]]
-    table = [header] + [[label, *cells] for label, cells in rows]
+    # a row under a sampler variant may stop at an earlier horizon (its horizons are a prefix)
+    table = [header] + [[label, *cells, *[""] * (len(horizons) - len(cells))] for label, cells in rows]
     widths = [max(len(r[i]) for r in table) for i in range(len(header))]
     lines = [title] + ["  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths)))
                        for r in table]
     return "\n".join(lines)
+
+
+def _longest(horizons: list[float] | None, rows: list[dict]) -> list[float]:
+    found = [x["horizon_s"] for x in rows]
+    return found if horizons is None or len(found) > len(horizons) else horizons
 
 
 def default_groups(summary: dict) -> list[str]:
@@ -77,12 +83,12 @@ def format_summary(summary: dict, metrics: Sequence[str] = TABLE_METRICS, groups
                 for base, block in summary.get("baselines", {}).items():
                     r = _rows_for(block, group, mode, metric)
                     if r:
-                        horizons = [x["horizon_s"] for x in r]
+                        horizons = _longest(horizons, r)
                         rows.append((f"[{base}]", [_cell(x) for x in r]))
                 for arm in arms:
                     r = _rows_for(visual[arm], group, mode, metric)
                     if r:
-                        horizons = [x["horizon_s"] for x in r]
+                        horizons = _longest(horizons, r)
                         rows.append((arm, [_cell(x) for x in r]))
                 for key, block in summary.get("differences", {}).items():
                     r = block.get(group, {}).get(mode, {}).get(metric)

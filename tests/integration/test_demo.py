@@ -375,6 +375,26 @@ def test_mini_demo_end_to_end_and_resume(tmp_path, capsys):
     assert main(["demo", "--out", str(out), "--profile", "mini", "--set", "train.lr=1e-3", "--no-progress"]) == 2
     assert "different demo profile" in capsys.readouterr().err
 
+    # a sampler variant and a contrast extend the run: only the new evaluations, the summary and the report run
+    extended = tmp_path / "variant" / "mini.yaml"
+    extended.parent.mkdir()
+    extended.write_text("base: mini\ncontrasts: [[ar_L2, pretrained]]\n"
+                        "sampler_variants:\n  - {name: t4, steps: trailing4, max_horizon_s: 1, arms: [parallel, ar_L2]}\n")
+    assert main(["demo", "--out", str(out), "--profile", str(extended), "--no-progress"]) == 0
+    fourth = capsys.readouterr()
+    assert "eval_ar_L2@t4_s0: running" in fourth.err and "summary: running" in fourth.err
+    assert fourth.err.count("skipped") == len(markers) - 2  # every stage of the first run but summary and report
+    s = json.loads((out / "summary.json").read_text())
+    variant = json.loads((out / "eval" / "ar_L2@t4_s0" / "visual_world_office_rollout_4fps.json").read_text())
+    assert variant["horizons_s"] == [1.0] and not (out / "eval" / "ar_L2@t4_s0" / "plan_world_office.json").exists()
+    # the contrast first; the variant's arms pair with each other and with themselves under the first sampler
+    assert list(s["differences"])[0] == "ar_L2-pretrained" and "ar_L2-parallel" in s["differences"]
+    assert {"ar_L2@t4-parallel@t4", "ar_L2@t4-ar_L2", "parallel@t4-parallel"} <= set(s["differences"])
+    assert "pretrained@t4" not in s["visual"]
+    d = s["differences"]["ar_L2@t4-parallel@t4"]["world_office"]["rollout_4fps"]["psnr"]
+    assert [r["horizon_s"] for r in d] == [1.0]
+    assert "time" not in s["visual"]["ar_L2@t4"]["world_office"]
+
 
 @pytest.mark.slow
 def test_mini_demo_with_the_navigation_policies(tmp_path, capsys):
