@@ -15,6 +15,11 @@ eval:
   closed_loop_goals_s: []
 
 contrasts: [[ar_L8, ar_L8_gt_context]]  # the verdict's first row: the paper's mechanism
+# the same models under another chain and under the paper's DDPM-250 on a subset (slow: 125x trailing2's forwards)
+sampler_variants:
+  - {name: trailing4, steps: trailing4}
+  - {name: ddpm250, sampler: ddpm, steps: "250", samples: 4, max_horizon_s: 2, seeds: 1,
+     arms: [parallel, ar_L8, ar_L8_gt_context]}
 seeds: 3
 shared_pretrain: false  # the seeds' CIs include the base's variation
 
