@@ -211,14 +211,22 @@ class Demo:
 
     def _train_stage(self, name: str, seed: int, arm) -> tuple[dict, list]:
         tok = self.tokenizer()
-        init = str(self.out / "runs" / self.pretrain_of(seed)) if arm is not None and arm.init == "pretrain" else ""
+        pretrain = str(self.out / "runs" / self.pretrain_of(seed))
+        init = self._parent_run(seed, arm)
         cfg = tr.run_config(self.p, arm=arm, seed=seed, root=self.root, latents=self.latents,
                             tokenizer_path=str(self.out / "tokenizer") if self.p.tokenizer.name != "pixel" else "",
                             latent_shape=tr.latent_geometry(self.p, tok), train_envs=self.train_envs,
-                            init_path=init, progress=self.progress)
+                            init_path=str(self.out / "runs" / init) if init else "", pretrain_path=pretrain,
+                            progress=self.progress)
         run_dir = self.out / "runs" / name
         result = tr.train_run(cfg, run_dir, self.out / "configs" / f"{name}.yaml")
         return result, [run_dir / "checkpoints" / "latest"]
+
+    def _parent_run(self, seed: int, arm) -> str:
+        """The run an arm forks from: the seed's pretraining, another arm's run of the seed, or none."""
+        if arm is None or arm.init == "scratch":
+            return ""
+        return self.pretrain_of(seed) if arm.init == "pretrain" else f"{arm.init}_s{seed}"
 
     def _world_metrics_stage(self) -> tuple[dict, list]:
         """The inverse-dynamics and feature models of the evaluation, trained on the training environments."""
@@ -284,7 +292,7 @@ class Demo:
         self.world_metrics = runner.run("world_metrics", metrics_inputs, self._world_metrics_stage)
         trained: dict[str, dict] = {}
         for name, seed, arm in self.run_names():
-            parent = trained.get(self.pretrain_of(seed), {}) if arm is not None and arm.init == "pretrain" else {}
+            parent = trained.get(self._parent_run(seed, arm), {})
             inputs = {"model": self.p.model, "train": self.p.train, "arm": arm, "seed": seed, "latents": lat,
                       "parent": parent.get("checkpoint")}
             trained[name] = runner.run(f"train_{name}", inputs,
@@ -324,8 +332,11 @@ class Demo:
             self.p, self.root, pol_dir, self.out / "runs" / ref, self.out / "eval" / "policies", envs,
             plan_cost_name(self.p, self.suite()), progress=self.progress))
 
-    def _arm_of(self, run: str) -> str:
-        return "pretrained" if run.startswith("pretrain_s") else run.rsplit("_s", 1)[0]
+    def _arm_of(self, name: str) -> str:
+        """The arm of a run or evaluation name: `ar_L8_s0` -> ar_L8, `pretrain@trailing4_s0` -> pretrained@trailing4."""
+        run, _, variant = name.rsplit("_s", 1)[0].partition("@")
+        arm = "pretrained" if run == "pretrain" else run
+        return f"{arm}@{variant}" if variant else arm
 
     def _summary_stage(self, trained: dict, runner: StageRunner, policies: dict | None = None) -> tuple[dict, list]:
         runs = [EvalRun(self._arm_of(n), int(n.rsplit("_s", 1)[1]), self.out / "eval" / n) for n in self.eval_names()]
@@ -391,14 +402,15 @@ class Demo:
             entry = out.setdefault(key, {"label": arm.label if arm else "pretraining (fork point)",
                                          "spec": profile_dict(arm) if arm else None, "runs": {}})
             entry["runs"][f"s{seed}"] = trained[name]
-        forked = [r for n, _, a in self.run_names() if a is not None and a.init == "pretrain"
+        forked = [r for n, _, a in self.run_names() if a is not None and a.init == "pretrain" and a.budget == "forwards"
                   for r in [trained[n]]]
         out["_matched_compute"] = {
             "forward_passes": sorted({r["forward_passes"] for r in forked}),
             "frames_per_step_equal": len({r["frames_per_step"] for r in forked}) <= 1,
             "note": "forked arms: the same supervised frames per optimizer step, and the same model forwards in all "
                     "(gradient + no-grad, as each objective counts them): a schedule with extra no-grad forwards "
-                    "runs fewer steps; CPU-seconds per run are in timing",
+                    "runs fewer steps; CPU-seconds per run are in timing. Arms budgeted otherwise (ArmSpec.budget: "
+                    "optimizer steps, generator updates) or forked from another arm are left out of this set",
         }
         return out
 

@@ -101,7 +101,13 @@ class ArmSpec:
     """One training arm: a trainer-config overlay on the profile's base run.
 
     overrides: `section.field=value` trainer overrides (objective, data sampling, model options).
-    init: "pretrain" (forked from the seed's pretraining) or "scratch".
+    init: "pretrain" (forked from the seed's pretraining), "scratch", or the name of an earlier arm
+        (forked from that arm's run of the same seed, e.g. Self Forcing from its ODE-regression warm
+        start; a teacher the schedule builds from `init` then comes from the seed's pretraining).
+    budget: "forwards" (the same model forwards as every other arm: a schedule with extra no-grad
+        forwards runs fewer optimizer steps), "optimizer_steps" (the fork's steps, whatever they
+        cost) or "generator_updates" (as many generator updates as the fork's steps: Self Forcing,
+        whose generator steps on every `objective.generator_every`-th optimizer step).
     eval_context_noise_t: the context-noise level generated frames get during this arm's rollouts
         (0 = clean); a model trained with context noise is evaluated at a level it was trained on.
     eval_sampler / eval_steps: the sampler and chain this arm is evaluated with ("" = the profile's);
@@ -111,6 +117,7 @@ class ArmSpec:
     name: str
     overrides: tuple[str, ...] = ()
     init: str = "pretrain"
+    budget: str = "forwards"  # forwards | optimizer_steps | generator_updates
     role: str = "core"  # core (every seed) | ablation | lever (first `extra_seeds` seeds)
     label: str = ""
     eval_context_noise_t: int = 0
@@ -456,10 +463,13 @@ def validate_profile(p: DemoProfile) -> None:
     if unknown:
         raise ValueError(f"profile {p.name!r}: eval.plan_arms names {unknown}, which are not arms of the profile; "
                          f"arms: {names}")
+    evaluated = names + (["pretrained"] if p.eval.eval_fork_point else [])
     for pair in p.contrasts:
         if len(pair) != 2 or pair[0] == pair[1]:
             raise ValueError(f"profile {p.name!r}: contrasts entry {list(pair)}: expected [A, B], two different arms")
-        missing = [n for n in pair if n not in names + (["pretrained"] if p.eval.eval_fork_point else [])]
+        # an arm under a sampler variant is named ARM@VARIANT
+        missing = [n for n in pair if n.split("@", 1)[0] not in evaluated
+                   or ("@" in n and n.split("@", 1)[1] not in [v.name for v in p.sampler_variants])]
         if missing:
             raise ValueError(f"profile {p.name!r}: contrasts entry {list(pair)} names {missing}, which are not "
                              f"evaluated arms of the profile; arms: {names}")
@@ -479,9 +489,17 @@ def validate_profile(p: DemoProfile) -> None:
         if v.max_horizon_s and not any(h <= v.max_horizon_s for h in p.eval.horizons_s):
             raise ValueError(f"sampler_variants.{v.name}: max_horizon_s {v.max_horizon_s:g} is below every horizon "
                              f"of eval.horizons_s {list(p.eval.horizons_s)}")
-    for a in p.arms:
-        if a.init not in ("pretrain", "scratch"):
-            raise ValueError(f"arm {a.name}: init {a.init!r}, expected pretrain or scratch")
+    for k, a in enumerate(p.arms):
+        earlier = {b.name: b for b in p.arms[:k]}
+        if a.init not in ("pretrain", "scratch") and a.init not in earlier:
+            raise ValueError(f"arm {a.name}: init {a.init!r}, expected pretrain, scratch or an earlier arm "
+                             f"({', '.join(earlier) or 'none'})")
+        if a.init in earlier and a.role == "core" and earlier[a.init].role != "core":
+            raise ValueError(f"arm {a.name}: a core arm runs on every seed, but its init arm {a.init!r} is a "
+                             f"{earlier[a.init].role} arm (first extra_seeds seeds only)")
+        if a.budget not in ("forwards", "optimizer_steps", "generator_updates"):
+            raise ValueError(f"arm {a.name}: budget {a.budget!r}, expected forwards, optimizer_steps or "
+                             "generator_updates")
         if a.role not in ("core", "ablation", "lever"):
             raise ValueError(f"arm {a.name}: role {a.role!r}, expected core, ablation or lever")
         if a.eval_context_noise_t < 0:

@@ -11,6 +11,8 @@ Matched compute counts every model forward, as the objective declares it
   - an arm whose schedule spends extra no-grad forwards gets proportionally fewer optimizer steps,
     so that every arm does the same number of forwards in all:
         steps = round(fork_steps x F / forwards per step).
+An arm may instead be budgeted by its optimizer steps or, for Self Forcing, by its generator updates
+(`ArmSpec.budget`); its forwards are recorded beside it and it is left out of the matched set.
 Every run's learning-rate warm-up is the same fraction of its own steps (train.warmup_steps /
 train.fork_steps for a fork). CPU-seconds are recorded beside the counts (the stage timing of
 summary.json).
@@ -74,9 +76,12 @@ def forward_passes(cfg: Config):
 
 
 def run_config(p: DemoProfile, *, arm: ArmSpec | None, seed: int, root: Path, latents: Path, tokenizer_path: str,
-               latent_shape: tuple[int, int], train_envs: list[str], init_path: str = "",
+               latent_shape: tuple[int, int], train_envs: list[str], init_path: str = "", pretrain_path: str = "",
                progress: bool = True) -> Config:
-    """The trainer config of the pretraining (`arm=None`) or of one arm, compute-matched."""
+    """The trainer config of the pretraining (`arm=None`) or of one arm, compute-matched.
+
+    init_path: the run the arm forks from (its pretraining, or the arm named by `arm.init`);
+    pretrain_path: the seed's pretraining, the teacher of a schedule forked from another arm."""
     import arforcing.training.objectives  # noqa: F401  (registers the schedules an arm's overlay names)
 
     t = p.train
@@ -96,14 +101,26 @@ def run_config(p: DemoProfile, *, arm: ArmSpec | None, seed: int, root: Path, la
                          "step (train.batch_size x train.goals_per_obs): compute could not be matched")
     cfg.train.batch_size = int(batch)
     base_steps = t.fork_steps + (t.pretrain_steps if arm.init == "scratch" else 0)
-    steps = max(1, round(base_steps * frames / forward_passes(cfg).total))
+    if arm.budget == "forwards":
+        steps = max(1, round(base_steps * frames / forward_passes(cfg).total))
+    elif arm.budget == "optimizer_steps":
+        steps = base_steps
+    else:  # generator_updates: the generator steps on every generator_every-th optimizer step
+        every = getattr(cfg.objective, "generator_every", None)
+        if every is None:
+            raise ValueError(f"{source}: budget generator_updates needs a schedule with objective.generator_every "
+                             f"(self_forcing); {cfg.objective.name} has none")
+        steps = base_steps * int(every)
     cfg.train.max_steps = steps
     # the warm-up is the same fraction of every run's own steps (warmup_steps / fork_steps, or of
     # pretrain + fork steps from scratch): an arm that pays for extra forwards with fewer steps does
     # not spend a larger share of them warming up
     cfg.optim.warmup_steps = round(t.warmup_steps * steps / base_steps)
     cfg.checkpoint.every = min(t.checkpoint_every, steps)
-    cfg.init.kind, cfg.init.path = ("ours", init_path) if arm.init == "pretrain" else ("scratch", "")
+    cfg.init.kind, cfg.init.path = ("scratch", "") if arm.init == "scratch" else ("ours", init_path)
+    if arm.init not in ("pretrain", "scratch") and getattr(cfg.objective, "teacher_init", None) == "":
+        # forked from another arm (an ODE-regression warm start): the teacher stays the pretrained model
+        cfg.objective.teacher_init = pretrain_path
     validate(cfg, source)
     return cfg
 
@@ -113,7 +130,7 @@ def check_arm_configs(p: DemoProfile) -> None:
     for arm in p.arms:
         run_config(p, arm=arm, seed=0, root=Path("data"), latents=Path("latents"), tokenizer_path="",
                    latent_shape=(3, p.tokenizer.image_size), train_envs=["world"], init_path="pretrain",
-                   progress=False)
+                   pretrain_path="pretrain", progress=False)
 
 
 def train_run(cfg: Config, run_dir: Path, config_file: Path) -> dict:

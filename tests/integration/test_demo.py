@@ -174,7 +174,7 @@ def test_shared_pretraining_and_planned_arms(tmp_path):
     """`full` forks every seed's arms from one pretraining and plans only the arms it names."""
     from arforcing.demo.pipeline import Demo
 
-    full = get_profile("full")
+    full = get_profile("full", ["shared_pretrain=true"])
     demo = Demo(tmp_path / "d", full, progress=False)
     runs = demo.run_names()
     pretrains = [n for n, _, a in runs if a is None]
@@ -184,6 +184,17 @@ def test_shared_pretraining_and_planned_arms(tmp_path):
     own = Demo(tmp_path / "e", get_profile("full", ["shared_pretrain=false"]), progress=False)
     assert [n for n, _, a in own.run_names() if a is None] == ["pretrain_s0", "pretrain_s1", "pretrain_s2"]
     assert own.pretrain_of(2) == "pretrain_s2"
+    # an arm forked from another arm trains after it, from its run of the same seed
+    names = [n for n, _, _ in own.run_names()]
+    assert names.index("ode_L8_s0") < names.index("self_forcing_L8_s0")
+    assert own._parent_run(0, own.p.arm("self_forcing_L8")) == "ode_L8_s0"
+    assert own._parent_run(2, own.p.arm("ar_L8")) == "pretrain_s2" and own._parent_run(0, None) == ""
+    # sampler variants: ARM@VARIANT_sSEED evaluates the run ARM_sSEED
+    evals = own.eval_names()
+    assert {"ar_L8@trailing4_s2", "pretrain@trailing4_s0", "self_forcing_L8@ddim2_s0"} <= set(evals)
+    assert own._arm_of("pretrain@trailing4_s0") == "pretrained@trailing4" and own._arm_of("pretrain_s1") == "pretrained"
+    assert "ar_L8@ddpm250_s1" not in evals and "pretrain@ddpm250_s0" not in evals  # seeds: 1, its arms
+    assert own._split("ar_L8@ddpm250_s0")[0] == "ar_L8_s0" and own._split("ar_L8_s0") == ("ar_L8_s0", None)
     assert set(full.eval.plan_arms) < {a.name for a in full.arms}
     with pytest.raises(ValueError, match="eval.plan_arms names \\['nope'\\]"):
         get_profile("full", ["eval.plan_arms=[parallel, nope]"])
@@ -211,11 +222,27 @@ def test_run_configs_match_forward_passes():
         if arm.init == "scratch":
             assert cfg.init.kind == "scratch" and cfg.train.max_steps == p.train.pretrain_steps + p.train.fork_steps
             continue
+        if arm.budget != "forwards":
+            continue  # below
         assert (cfg.init.kind, cfg.init.path) == ("ours", "/runs/pretrain_s1")
         assert abs(fp.total * cfg.train.max_steps - budget) <= fp.total / 2, arm.name  # forwards matched
         # the warm-up is the same share of every arm's own steps
         share = p.train.warmup_steps / p.train.fork_steps
         assert abs(cfg.optim.warmup_steps - share * cfg.train.max_steps) <= 0.5, arm.name
+    # Self Forcing from its ODE-regression warm start: as many generator updates as AR Forcing's steps, the
+    # teacher from the seed's pretraining; the warm start gets the fork's optimizer steps
+    ode = run_config(p, arm=p.arm("ode_L8"), **common)
+    assert (ode.objective.name, ode.train.max_steps, ode.init.path) == ("ode_regression", p.train.fork_steps,
+                                                                        "/runs/pretrain_s1")
+    sf = run_config(p, arm=p.arm("self_forcing_L8"), **{**common, "init_path": "/runs/ode_L8_s1",
+                                                        "pretrain_path": "/runs/pretrain_s1"})
+    assert sf.train.max_steps == p.train.fork_steps * sf.objective.generator_every
+    assert (sf.init.path, sf.objective.teacher_init) == ("/runs/ode_L8_s1", "/runs/pretrain_s1")
+    assert abs(sf.optim.warmup_steps - p.train.warmup_steps / p.train.fork_steps * sf.train.max_steps) <= 0.5
+    with pytest.raises(ConfigError, match="budget generator_updates needs"):
+        get_profile("full", ["arms.ar_L8.budget=generator_updates"])
+    with pytest.raises(ConfigError, match="init 'self_forcing_L8', expected pretrain, scratch or an earlier arm"):
+        get_profile("full", ["arms.ode_L8.init=self_forcing_L8"])
     ar = run_config(p, arm=p.arm("ar_L8"), **common)
     assert (ar.objective.name, ar.train.batch_size, ar.train.max_steps) == ("ar_forcing", frames // 8, p.train.fork_steps)
     capped = forward_passes(run_config(p, arm=p.arm("ar_L8_capped"), **common))

@@ -125,3 +125,16 @@ def test_self_forcing_after_a_warm_start_keeps_the_pretrained_teacher(pretrained
     assert same(state(objective.teacher), load_file(str(pretrained / "model.safetensors")))
     assert same(state(objective.critic), state(objective.teacher))
     assert not same(ode_weights, state(objective.teacher))
+
+
+def test_the_teacher_is_the_pretrained_ema(tmp_path):
+    """Distinct model and EMA weights in the init run: the teacher is the EMA (the model as it is evaluated)."""
+    from safetensors.torch import load_file
+
+    from arforcing.models.checkpoint import save_model
+
+    path = tmp_path / "with_ema"
+    save_model(path, make_model(0), ema=make_model(2))
+    _, objective = built(ode_config(path))
+    assert same(dict(objective.teacher.state_dict()), load_file(str(path / "ema.safetensors")))
+    assert not same(dict(objective.teacher.state_dict()), load_file(str(path / "model.safetensors")))

@@ -49,13 +49,26 @@ arms:  # after quick's parallel and ar_L8
     role: lever
     label: AR Forcing L=8, context noise t<=100
     eval_context_noise_t: 50
+  ode_L8:
+    # Self Forcing's warm start, as its reference recipe has one: the generator learns to jump from the
+    # points of the base's DDIM ODE (trailing8, teacher = the base's EMA) on its own few-step chain
+    # (trailing4) to the ODE's end; the fork's optimizer steps, whatever their forwards cost
+    overrides: [objective.name=ode_regression, objective.teacher_chain=trailing8]
+    role: lever
+    budget: optimizer_steps
+    label: ODE regression (Self Forcing's warm start)
+    eval_sampler: renoise
+    eval_steps: trailing4
   self_forcing_L8:
-    # Self Forcing (DMD) from the same base at the same forward-pass compute, evaluated with its own
-    # few-step sampler (configs/world/self_forcing.yaml holds the CPU learning rates)
+    # Self Forcing (DMD) from its ODE-regression warm start, teacher and critic from the base's EMA, with
+    # as many generator updates as AR Forcing's optimizer steps (its forwards are reported beside them),
+    # evaluated with its own few-step sampler (configs/world/self_forcing.yaml holds the CPU learning rates)
     overrides: [objective.name=self_forcing, objective.len_traj_pred=8, objective.critic_lr=1e-4, optim.lr=5e-5,
                 "optim.betas=[0.0, 0.999]", optim.weight_decay=0.01]
+    init: ode_L8
+    budget: generator_updates
     role: lever
-    label: Self Forcing L=8 (DMD)
+    label: Self Forcing L=8 (DMD, from ODE regression)
     eval_sampler: renoise
     eval_steps: trailing4
 
@@ -74,13 +87,21 @@ eval:
   world_metrics_steps: 1000
   policy_steps: 1000  # the CPU-sized GNM and NoMaD beside the world model
 
-# the verdict's first row: AR Forcing against its ground-truth-context twin (the paper's mechanism)
-contrasts: [[ar_L8, ar_L8_gt_context]]
+# the verdict's first row: AR Forcing against its ground-truth-context twin (the paper's mechanism);
+# Self Forcing against AR Forcing, each with its own sampler and both under DDIM trailing2
+contrasts: [[ar_L8, ar_L8_gt_context], [self_forcing_L8, ar_L8], [self_forcing_L8@ddim2, ar_L8]]
+# the core arms under another chain and the paper's DDPM-250 (a subset: 125x trailing2's forwards);
+# Self Forcing and the fork point under Self Forcing's renoise sampler, Self Forcing under the others' DDIM
+sampler_variants:
+  - {name: trailing4, steps: trailing4}
+  - {name: ddpm250, sampler: ddpm, steps: "250", samples: 4, max_horizon_s: 2, seeds: 1,
+     arms: [parallel, ar_L8, ar_L8_gt_context]}
+  - {name: renoise4, sampler: renoise, steps: trailing4, seeds: 1, arms: [pretrained, ar_L8, self_forcing_L8]}
+  - {name: ddim2, sampler: ddim, steps: trailing2, seeds: 1, arms: [ode_L8, self_forcing_L8]}
 seeds: 3
 extra_seeds: 1
-# one pretraining (seed 0) that every seed's arms fork from, as the paper fine-tunes the one NWM checkpoint:
-# seeds then vary the fine-tuning only (its data order and noise), not the base
-shared_pretrain: true
+# one pretraining per seed: the seeds' intervals include the base's variation
+shared_pretrain: false
 
 budget_s: {world: 80, tokenizer: 1, latents: 20, world_metrics: 100, pretrain: 400, arms: 2700, eval: 2100,
            policies: 900, report: 100}

@@ -1,6 +1,6 @@
 """ODE regression: the warm start Self Forcing gives its generator before DMD.
 
-A frozen teacher (the initial weights, like Self Forcing's teacher) integrates the deterministic
+A frozen teacher (the initial run's EMA weights, like Self Forcing's teacher) integrates the deterministic
 DDIM ODE from fresh noise on `teacher_chain`, conditioned on a ground-truth context, action and
 rel_t; the points of that trajectory at the generator's few-step timesteps (`sampler_chain`,
 trailing4 = 999, 749, 499, 249) and its end point x̂0* are kept, without gradient. The generator
@@ -79,7 +79,8 @@ class ODERegressionObjective(Objective):
         if state is None:
             raise ConfigError("objective.name = ode_regression needs pretrained weights for its teacher: set "
                               "init.kind = ours or nwm and init.path (init.kind = scratch gives none)")
-        self.teacher = copy_with_weights(model, state["model"], device).eval().requires_grad_(False)
+        # the EMA weights: the pretrained model as it is evaluated (and Self Forcing's teacher, too)
+        self.teacher = copy_with_weights(model, state["ema"], device).eval().requires_grad_(False)
 
     @torch.no_grad()
     def trajectory(self, diffusion, noise: torch.Tensor, kwargs: dict) -> tuple[torch.Tensor, torch.Tensor]:
