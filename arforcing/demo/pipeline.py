@@ -33,7 +33,7 @@ import torch
 
 from arforcing.demo import training as tr
 from arforcing.demo.evaluate import EvalTarget, build_suite, evaluate_run, plan_cost_name
-from arforcing.demo.profiles import DemoProfile, profile_dict, section_digest
+from arforcing.demo.profiles import DemoProfile, pinned_dict, profile_dict, section_digest
 from arforcing.demo.stages import StagePlan, StageRunner
 from arforcing.demo.summary import TRAIN_GROUP, EvalRun, build_summary
 from arforcing.utils.io import atomic_write_json
@@ -59,7 +59,7 @@ def _check_run_dir(out: Path, p: DemoProfile) -> None:
     path = out / "demo.json"
     # the number of seeds and the budgets do not change any stage's results: more seeds extend a run
     # contrasts only change the summary (an input of its stage); a sampler variant adds evaluations
-    pinned = {k: v for k, v in profile_dict(p).items()
+    pinned = {k: v for k, v in pinned_dict(p).items()
               if k not in ("seeds", "budget_s", "description", "contrasts", "sampler_variants")}
     wanted = {"format": RUN_FORMAT, "profile": pinned, "digest": section_digest(pinned)}
     # the digest differs whenever the profile does; the profile's own fields say how

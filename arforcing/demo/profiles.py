@@ -96,6 +96,11 @@ class TrainSpec:
         return self.batch_size * self.goals_per_obs
 
 
+# metadata of a schema field added after runs were made with the schema: while it holds its default it is
+# left out of stage digests and of a run directory's pinned profile, so those runs resume unchanged
+ADDED = {"added": True}
+
+
 @dataclass(frozen=True)
 class ArmSpec:
     """One training arm: a trainer-config overlay on the profile's base run.
@@ -117,7 +122,7 @@ class ArmSpec:
     name: str
     overrides: tuple[str, ...] = ()
     init: str = "pretrain"
-    budget: str = "forwards"  # forwards | optimizer_steps | generator_updates
+    budget: str = field(default="forwards", metadata=ADDED)  # forwards | optimizer_steps | generator_updates
     role: str = "core"  # core (every seed) | ablation | lever (first `extra_seeds` seeds)
     label: str = ""
     eval_context_noise_t: int = 0
@@ -516,7 +521,35 @@ def profile_dict(p: DemoProfile) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(p)))
 
 
+def _added_at_default(obj, f: dataclasses.Field) -> bool:
+    return bool(f.metadata.get("added")) and getattr(obj, f.name) == f.default
+
+
+def _digest_value(value) -> str:
+    """How a dataclass inside a stage's inputs enters its digest: its repr, without the fields added to the
+    schema later that hold their default (the repr the runs made before them were digested with)."""
+    if dataclasses.is_dataclass(value):
+        shown = [f for f in dataclasses.fields(value) if f.repr and not _added_at_default(value, f)]
+        return f"{type(value).__qualname__}({', '.join(f'{f.name}={getattr(value, f.name)!r}' for f in shown)})"
+    return str(value)
+
+
+def pinned_dict(obj) -> dict:
+    """`dataclasses.asdict` without the later-added fields that hold their default, at any depth."""
+    out = {}
+    for f in dataclasses.fields(obj):
+        if _added_at_default(obj, f):
+            continue
+        value = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value):
+            value = pinned_dict(value)
+        elif isinstance(value, (list, tuple)):
+            value = [pinned_dict(v) if dataclasses.is_dataclass(v) else v for v in value]
+        out[f.name] = value
+    return json.loads(json.dumps(out))
+
+
 def section_digest(obj) -> str:
     """Short hash of a (nested) dataclass or JSON-able value: the fingerprint of a stage's inputs."""
     data = dataclasses.asdict(obj) if dataclasses.is_dataclass(obj) else obj
-    return hashlib.sha256(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    return hashlib.sha256(json.dumps(data, sort_keys=True, default=_digest_value).encode()).hexdigest()[:16]

@@ -122,3 +122,24 @@ def test_unknown_names_and_missing_files():
 if __name__ == "__main__" and sys.argv[1:] == ["--update"]:  # re-pin the built-in profiles' values
     FIXTURE.write_text(json.dumps({n: profile_dict(load_profile(n)) for n in profile_names()}, indent=1) + "\n")
     print(f"wrote {FIXTURE}")
+
+
+def test_fields_added_later_keep_older_runs_resumable():
+    """A schema field added after runs were made leaves their stage digests and pinned profile unchanged
+    while it holds its default: the digest of an arm is the repr it had before the field existed."""
+    import dataclasses
+    import hashlib
+
+    from arforcing.demo.profiles import ArmSpec, pinned_dict, section_digest
+
+    before = ("ArmSpec(name='ar', overrides=('objective.name=ar_forcing',), init='pretrain', role='core', label='', "
+              "eval_context_noise_t=0, eval_sampler='', eval_steps='')")
+    arm = ArmSpec(name="ar", overrides=("objective.name=ar_forcing",))
+    old_digest = hashlib.sha256(json.dumps({"arm": before, "seed": 0}, sort_keys=True).encode()).hexdigest()[:16]
+    assert section_digest({"arm": arm, "seed": 0}) == old_digest
+    assert "budget" not in pinned_dict(arm)
+    # set away from its default, the field enters both
+    changed = dataclasses.replace(arm, budget="optimizer_steps")
+    assert section_digest({"arm": changed, "seed": 0}) != old_digest
+    assert pinned_dict(changed)["budget"] == "optimizer_steps"
+    assert "budget" not in pinned_dict(load_profile("quick"))["arms"][0]
