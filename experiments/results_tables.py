@@ -3,8 +3,9 @@
     python experiments/results_tables.py DEMO_DIR [--mean-horizons 1,4,16]
 
 Prints, for the rollout mode:
-- arm - reference (continued parallel) per horizon, training environments pooled and held out, for
-  PSNR, SSIM and idm_action_error (bold: the 95% CI excludes zero);
+- every paired difference A - B (the profile's contrasts first, then arm - continued parallel) per
+  horizon, training environments pooled and held out, for PSNR, SSIM and the two IDM action errors
+  (bold: the 95% CI excludes zero; "sd": the spread of the per-seed means);
 - every arm's means next to the baselines (PSNR / idm_action_error / idm_fd) at a few horizons;
 - the planning and closed-loop means per arm, and the policies' rows (the paper's 2 s table), if any.
 Labels are the arms' labels in summary.json. Numbers are rounded for reading; summary.json has them all.
@@ -16,7 +17,7 @@ import argparse
 import json
 from pathlib import Path
 
-DIGITS = {"psnr": 2, "ssim": 3, "idm_action_error": 3}
+DIGITS = {"psnr": 2, "ssim": 3, "idm_action_error": 3, "idm_action_error_cond": 3}
 GROUPS = (("train_envs", "training environments pooled"), ("world_heldout", "held out (world_heldout)"))
 
 
@@ -34,23 +35,34 @@ def label(summary: dict, arm: str) -> str:
     return summary.get("arms", {}).get(arm, {}).get("label") or arm
 
 
+def _pair_label(summary: dict, key: str) -> str:
+    a, b = key.split("-", 1)  # arm names have no "-"; a sampler variant is ARM@VARIANT
+    return f"{label(summary, a)} − {label(summary, b)}"
+
+
 def difference_tables(summary: dict) -> str:
-    mode, ref = _mode(summary), summary["statistics"]["reference_arm"]
+    """Every paired difference in summary.json's order (the profile's contrasts first), with the standard
+    deviation of the per-seed means beside each interval when there are several seeds."""
+    mode = _mode(summary)
     out = []
     for group, title in GROUPS:
         for metric, d in DIGITS.items():
-            rows, horizons = [], None
+            rows, horizons = [], []
             for key, block in summary["differences"].items():
                 per_h = block.get(group, {}).get(mode, {}).get(metric)
-                if not per_h or not key.endswith(f"-{ref}"):
+                if not per_h:
                     continue
-                horizons = [r["horizon_s"] for r in per_h]
-                rows.append(f"| {label(summary, key[: -len(ref) - 1])} | " + " | ".join(_signed(r, d) for r in per_h) + " |")
+                if len(per_h) > len(horizons):
+                    horizons = [r["horizon_s"] for r in per_h]
+                cells = [_signed(r, d) + (f" sd {r['seed_sd']:.{d}f}" if r.get("seed_sd") is not None else "")
+                         for r in per_h]
+                rows.append((_pair_label(summary, key), cells))
             if rows:
-                out.append(f"{metric}, arm − {label(summary, ref)}, {title}\n")
-                out.append("| arm | " + " | ".join(f"{h:g} s" for h in horizons) + " |")
+                out.append(f"{metric}, A − B (paired), {title}\n")
+                out.append("| A − B | " + " | ".join(f"{h:g} s" for h in horizons) + " |")
                 out.append("|---|" + "---|" * len(horizons))
-                out += rows + [""]
+                out += [f"| {name} | " + " | ".join(cells + ["–"] * (len(horizons) - len(cells))) + " |"
+                        for name, cells in rows] + [""]
     return "\n".join(out)
 
 
