@@ -15,9 +15,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from arforcing.evaluation.planning_data import PlanningModel
     from arforcing.planning.cem import CEMConfig
     from arforcing.planning.parameterization import PlanPrior
+    from arforcing.planning.planner import PlanningModel
 
 
 # arforcing.rollout.SAMPLERS, spelled out here so building the parser does not import torch
@@ -227,6 +227,32 @@ def _with_protocol(model: PlanningModel, resolved) -> PlanningModel:
     return protocol_planning_model(model, resolved)
 
 
+def _world_model_planner(args: argparse.Namespace, protocol):
+    """The planner of `eval plan` / `eval closed-loop` with a world model: CEM, or with
+    `--proposals FILE` that file's candidates ranked by the world model (then also its samples)."""
+    from arforcing.evaluation.planning import cem_planner, model_cost
+
+    cem, prior, model = setup_from_args(args)
+    model = _with_protocol(model, protocol)
+    if not getattr(args, "proposals", None):
+        return cem_planner(model, args.dataset, root=args.data, param=args.param, cost=args.cost, cem=cem,
+                           prior=prior, alexnet_weights=args.alexnet_weights), None
+    from arforcing.data.format import DatasetPaths
+    from arforcing.data.registry import get_dataset
+    from arforcing.evaluation.planning import proposal_samples
+    from arforcing.planning.parameterization import load_proposals
+    from arforcing.planning.proposals import FileProposals, RankedProposals
+
+    props = load_proposals(args.proposals, args.dataset)
+    samples = proposal_samples(DatasetPaths(args.data, args.dataset, args.splits), props, args.proposals,
+                               model.context_size, split=args.split, limit=args.limit)
+    ranker = RankedProposals(FileProposals(props, str(args.proposals)), model,
+                             model_cost(model, args.cost, alexnet_weights=args.alexnet_weights),
+                             props.positions.shape[1], repeats=cem.repeats, max_batch=cem.max_batch,
+                             spec=get_dataset(args.dataset, root=args.data))
+    return ranker, samples
+
+
 def run_plan_command(args: argparse.Namespace) -> int:
     from arforcing.data.registry import get_dataset
     from arforcing.evaluation.planning import DEFAULT_HORIZONS_S, PlanEvalConfig, evaluate_plan, horizon_frames
@@ -236,17 +262,15 @@ def run_plan_command(args: argparse.Namespace) -> int:
         return run_policy_plan_command(args)
     if args.horizons is None:
         args.horizons = DEFAULT_HORIZONS_S  # before command_line(), which spells out every option
-    cfg = PlanEvalConfig(args.horizons, args.param, args.cost, None, None, args.seed, args.batch_size)
+    cfg = PlanEvalConfig(args.horizons, args.seed, args.batch_size)
     if args.batch_size < 1:
         raise ValueError(f"--batch-size must be >= 1, got {args.batch_size}")
     for s in args.horizons:
         horizon_frames(s, get_dataset(args.dataset, root=args.data).fps)
-    cem, prior, model = setup_from_args(args)
-    model = _with_protocol(model, protocol)
-    result = evaluate_plan(model, args.data, args.dataset, args.out, replace(cfg, cem=cem, prior=prior),
-                           splits=args.splits, split=args.split, index=args.index, limit=args.limit,
-                           proposals=args.proposals, alexnet_weights=args.alexnet_weights,
-                           command=command_line(args, "plan"), progress=not args.no_progress)
+    planner, samples = _world_model_planner(args, protocol)
+    result = evaluate_plan(planner, args.data, args.dataset, args.out, cfg, splits=args.splits, split=args.split,
+                           index=args.index, limit=args.limit, samples=samples, command=command_line(args, "plan"),
+                           progress=not args.no_progress)
     for h, entry in result["horizons"].items():
         cells = " ".join(f"{k}={v['mean']:.4g}" for k, v in entry["metrics"].items() if v)
         print(f"{args.dataset} plan {h}s ({entry['n']} samples): {cells}")
@@ -259,14 +283,13 @@ def run_closed_loop_command(args: argparse.Namespace) -> int:
 
     protocol = _resolve_protocol(args, "closed-loop")
     cfg = ClosedLoopConfig(args.goals, args.episodes, args.execute, args.budget_factor, args.pos_tol, args.yaw_tol,
-                           args.param, args.cost, seed=args.seed)
+                           seed=args.seed)
     if args.policy:
         return run_policy_closed_loop_command(args, cfg)
-    cem, prior, model = setup_from_args(args)
-    model = _with_protocol(model, protocol)
-    result = evaluate_closed_loop(model, args.data, args.dataset, args.out, replace(cfg, cem=cem, prior=prior),
-                                  splits=args.splits, split=args.split, alexnet_weights=args.alexnet_weights,
-                                  command=command_line(args, "closed-loop"), progress=not args.no_progress)
+    planner, _ = _world_model_planner(args, protocol)
+    result = evaluate_closed_loop(planner, args.data, args.dataset, args.out, cfg, splits=args.splits,
+                                  split=args.split, command=command_line(args, "closed-loop"),
+                                  progress=not args.no_progress)
     for g, entry in result["horizons"].items():
         cells = " ".join(f"{k}={v['mean']:.3g}" for k, v in entry["metrics"].items() if v)
         print(f"{args.dataset} closed-loop {g}s ({entry['n']} episodes): {cells}")
@@ -285,8 +308,9 @@ def _print(result: dict, out_dir: str | Path) -> None:
 
 def run_policy_plan_command(args) -> int:
     """`eval plan --policy RUN` / `eval plan --propose RUN --checkpoint WM --samples 16,32`."""
-    from arforcing.evaluation.policy_planning import PolicyPlanner, evaluate_policy_plan
-    from arforcing.planning.cem import CEMConfig
+    from arforcing.demo.policies import policy_alone, policy_proposals
+    from arforcing.evaluation.planning import model_cost
+    from arforcing.evaluation.policy_planning import PolicyPlanner
 
     set_threads(args.threads)
     if args.policy and args.propose:
@@ -298,35 +322,38 @@ def run_policy_plan_command(args) -> int:
         raise ValueError(f"--horizons {args.horizons}: policies plan the 2 s horizon only (8 steps at 4 fps)")
     if args.samples and not args.propose:
         raise ValueError("--samples goes with --propose (NoMaD samples ranked by the world model)")
-    world, samples = None, ()
-    if args.propose:
+    common = dict(seed=args.seed, batch_size=args.batch_size, split=args.split, splits=args.splits, index=args.index,
+                  limit=args.limit, progress=not args.no_progress)
+    if not args.propose:
+        result = policy_alone(PolicyPlanner(args.policy, device=args.device), args.data, args.dataset, args.out,
+                              command=command_line(args, "plan"), **common)
+    else:
         args.samples = args.samples or (16.0, 32.0)  # before command_line(), which spells out every option
         samples = tuple(int(n) for n in args.samples)
         if any(n != s or n < 1 for n, s in zip(samples, args.samples)):
             raise ValueError(f"--samples must be positive integers, got {args.samples}")
         cem, _, world = setup_from_args(args)
-    else:
-        cem = CEMConfig(1, 1, args.repeats, 1, args.max_batch)
-    planner = PolicyPlanner(args.propose or args.policy, device=args.device)
-    result = evaluate_policy_plan(
-        planner, args.data, args.dataset, args.out, world_model=world, samples=samples, cost=args.cost,
-        repeats=cem.repeats, max_batch=cem.max_batch, seed=args.seed, batch_size=args.batch_size, split=args.split,
-        splits=args.splits, index=args.index, limit=args.limit, alexnet_weights=args.alexnet_weights,
-        command=command_line(args, "plan"), progress=not args.no_progress)
+        planner = PolicyPlanner(args.propose, device=args.device)
+        if planner.kind != "nomad":
+            raise ValueError("--propose needs a NoMaD policy (its samples are ranked)")
+        cost = model_cost(world, args.cost, alexnet_weights=args.alexnet_weights)
+        result = policy_proposals(planner, world, cost, samples, args.data, args.dataset, args.out,
+                                  repeats=cem.repeats, max_batch=cem.max_batch, command=command_line(args, "plan"),
+                                  **common)
     _print(result, args.out)
     return 0
 
 
 def run_policy_closed_loop_command(args, cfg) -> int:
     """`eval closed-loop --policy RUN`: the policy drives the simulator."""
-    from arforcing.evaluation.policy_planning import PolicyPlanner, evaluate_policy_closed_loop
+    from arforcing.evaluation.closed_loop import evaluate_closed_loop
+    from arforcing.evaluation.policy_planning import PolicyPlanner
 
     set_threads(args.threads)
     planner = PolicyPlanner(args.policy, device=args.device)
-    cfg = replace(cfg, cost="none (policy)")  # the CEM options of the config are not used
-    result = evaluate_policy_closed_loop(planner, args.data, args.dataset, args.out, cfg, splits=args.splits,
-                                         split=args.split, command=command_line(args, "closed-loop"),
-                                         progress=not args.no_progress)
+    result = evaluate_closed_loop(planner, args.data, args.dataset, args.out, cfg, splits=args.splits,
+                                  split=args.split, command=command_line(args, "closed-loop"),
+                                  progress=not args.no_progress)
     for g, entry in result["horizons"].items():
         cells = " ".join(f"{k}={v['mean']:.3g}" for k, v in entry["metrics"].items() if v)
         print(f"{args.dataset} closed-loop (policy) {g}s ({entry['n']} episodes): {cells}")

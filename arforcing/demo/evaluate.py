@@ -67,7 +67,7 @@ def evaluate_run(p: DemoProfile, run_dir: Path, eval_dir: Path, root: Path, targ
     distribution distances in rollout mode ("" = none)."""
     from arforcing.context import ContextUpdate
     from arforcing.evaluation.closed_loop import ClosedLoopConfig, evaluate_closed_loop
-    from arforcing.evaluation.planning import PlanEvalConfig, evaluate_plan, planning_model
+    from arforcing.evaluation.planning import PlanEvalConfig, cem_planner, evaluate_plan, planning_model
     from arforcing.evaluation.visual import VisualEvalConfig, run_visual_eval
     from arforcing.evaluation.world_model import CheckpointPredictor, load_world_model
     from arforcing.planning.cem import CEMConfig
@@ -99,16 +99,19 @@ def evaluate_run(p: DemoProfile, run_dir: Path, eval_dir: Path, root: Path, targ
     planning = planning_model(str(run_dir), sampler=e.sampler, steps=chain(e.plan_steps), clip_denoised=e.clip_denoised,
                               update=update)
     for t in targets:
-        if plan and e.plan_samples > 0 and e.plan_horizons_s:
-            evaluate_plan(planning, root, t.dataset, eval_dir,
-                          PlanEvalConfig(horizons_s=tuple(e.plan_horizons_s), cost=cost, cem=cem, seed=seed),
-                          limit=e.plan_samples, progress=progress, command=f"{command} (plan {t.dataset})")
+        wants_plan = plan and e.plan_samples > 0 and e.plan_horizons_s
+        wants_closed = plan and e.closed_loop_episodes > 0 and e.closed_loop_goals_s
+        if wants_plan or wants_closed:
+            planner = cem_planner(planning, t.dataset, root=root, cost=cost, cem=cem)
+        if wants_plan:
+            evaluate_plan(planner, root, t.dataset, eval_dir,
+                          PlanEvalConfig(horizons_s=tuple(e.plan_horizons_s), seed=seed), limit=e.plan_samples,
+                          progress=progress, command=f"{command} (plan {t.dataset})")
             files.append(f"plan_{t.dataset}.json")
-        if plan and e.closed_loop_episodes > 0 and e.closed_loop_goals_s:
+        if wants_closed:
             cl = ClosedLoopConfig(goals_s=tuple(e.closed_loop_goals_s), episodes=e.closed_loop_episodes,
-                                  execute=e.closed_loop_execute, budget_factor=e.closed_loop_budget_factor,
-                                  cost=cost, cem=cem, seed=seed)
-            evaluate_closed_loop(planning, root, t.dataset, eval_dir, cl, progress=progress,
+                                  execute=e.closed_loop_execute, budget_factor=e.closed_loop_budget_factor, seed=seed)
+            evaluate_closed_loop(planner, root, t.dataset, eval_dir, cl, progress=progress,
                                  command=f"{command} (closed loop {t.dataset})")
             files.append(f"closed_loop_{t.dataset}.json")
     for f in files:  # every JSON must parse: a marker is only written over complete results

@@ -9,7 +9,11 @@ Both stages are resumable like every other (policy runs resume from their checkp
 planning evaluations from their shards).
 
 `train_world_policies` and `evaluate_world_policies` are the same two steps for any embedded world
-(docs/policies.md, "Library calls").
+(docs/policies.md, "Library calls"). The table's rows from the planners
+(`evaluation.policy_planning.PolicyPlanner`, `planning.proposals.RankedProposals`): `policy_alone`
+scores the policy on CEM planning's samples (NWM's 4-frame context) at 2 s; `policy_proposals`
+ranks max(N) NoMaD samples once and writes one planning JSON per N from the first N of them
+(`first_n`), so every xN shares one set of rollouts (`eval plan --policy / --propose` too).
 """
 
 from __future__ import annotations
@@ -21,9 +25,14 @@ from typing import TYPE_CHECKING
 from arforcing.demo.profiles import DemoProfile
 
 if TYPE_CHECKING:
-    from arforcing.evaluation.planning_data import PlanningModel
+    from arforcing.evaluation.policy_planning import PolicyPlanner
+    from arforcing.planning.costs import PlanningCost
+    from arforcing.planning.planner import PlanningModel
     from arforcing.policies.train import PolicyTrainResult
     from arforcing.policies.train_config import PolicyTrainConfig
+
+WORLD_CONTEXT = 4  # the world model's context frames (NWM's), which decide the planning index's valid samples
+POLICY_HORIZON = 8  # steps of the policy rows: 2 s at 4 fps
 
 
 def train_policies(p: DemoProfile, root: Path, out: Path, train_envs: list[str], *, progress: bool) -> tuple[dict, list]:
@@ -62,7 +71,7 @@ def _closed_loop(p: DemoProfile, root: Path, policies_dir: Path, out: Path, data
         return {}
     cfg = ClosedLoopConfig(goals_s=tuple(e.closed_loop_goals_s), episodes=e.closed_loop_episodes,
                            execute=e.closed_loop_execute, budget_factor=e.closed_loop_budget_factor,
-                           cost="none (policy)", seed=0)
+                           seed=0)
     rows = evaluate_world_policies_closed_loop({"gnm": policies_dir / "gnm", "nomad": policies_dir / "nomad"}, root,
                                                datasets, out, cfg, progress=progress,
                                                command=f"arforcing demo --profile {p.name}")
@@ -135,20 +144,92 @@ def train_world_policies(root: str | Path, out_dir: str | Path, *, datasets: lis
 POLICY_LABELS = {"gnm": "GNM", "nomad": "NoMaD"}  # the rows of the paper's planning table
 
 
+def _check_horizon(planner: PolicyPlanner) -> None:
+    if planner.config.len_traj_pred < POLICY_HORIZON:
+        raise ValueError(f"{planner.directory}: the policy predicts {planner.config.len_traj_pred} steps, the 2 s "
+                         f"horizon needs {POLICY_HORIZON} (the published GNM predicts 5: train one with "
+                         f"len_traj_pred = {POLICY_HORIZON})")
+
+
+def policy_alone(planner: PolicyPlanner, root: str | Path, dataset: str, out_dir: str | Path, **kw) -> dict[str, dict]:
+    """The policy alone on CEM planning's samples at 2 s: {"plan_<dataset>_policy.json": planning JSON}.
+    `kw`: `evaluate_plan`'s seed / batch_size (as `seed`, `batch_size`) and sample options."""
+    from arforcing.evaluation.planning import PlanEvalConfig, evaluate_plan
+    from arforcing.data.registry import get_dataset
+
+    _check_horizon(planner)
+    fps = get_dataset(dataset, root=root).fps
+    cfg = PlanEvalConfig(horizons_s=(POLICY_HORIZON / fps,), seed=kw.pop("seed", 0), batch_size=kw.pop("batch_size", 1))
+    name = f"plan_{dataset}_policy"
+    return {f"{name}.json": evaluate_plan(planner, root, dataset, out_dir, cfg, index_context=WORLD_CONTEXT, name=name,
+                                          **kw)}
+
+
+def policy_proposals(planner: PolicyPlanner, world_model: PlanningModel, cost: PlanningCost, samples: tuple[int, ...],
+                     root: str | Path, dataset: str, out_dir: str | Path, *, repeats: int = 3,
+                     max_batch: int | None = None, **kw) -> dict[str, dict]:
+    """NoMaD's samples ranked by `world_model` at 2 s, one JSON per N of `samples`:
+    {"plan_<dataset>_x<N>.json": planning JSON}, all from one ranking of max(N) samples."""
+    from arforcing.data.registry import get_dataset
+    from arforcing.evaluation.planning import PlanEvalConfig, evaluate_plan
+    from arforcing.planning.proposals import RankedProposals
+    from arforcing.utils.io import atomic_write_json
+
+    if not samples or min(samples) < 1:
+        raise ValueError(f"--samples must be positive, got {samples}")
+    _check_horizon(planner)
+    spec = get_dataset(dataset, root=root)
+    ranker = RankedProposals(planner, world_model, cost, max(samples), repeats=repeats, max_batch=max_batch, spec=spec)
+    cfg = PlanEvalConfig(horizons_s=(POLICY_HORIZON / spec.fps,), seed=kw.pop("seed", 0),
+                         batch_size=kw.pop("batch_size", 1))
+    doc = evaluate_plan(ranker, root, dataset, out_dir, cfg, name=f"plan_{dataset}_proposals", **kw)
+    out = {f"plan_{dataset}_x{n}.json": first_n(doc, n, planner.identity) for n in samples}
+    for file, view in out.items():
+        atomic_write_json(Path(out_dir) / file, view)
+    return out
+
+
+def first_n(doc: dict, n: int, policy: dict) -> dict:
+    """The "xN" row of a ranking's planning JSON: each sample's lowest-cost candidate among its first
+    n (`metrics`), the first one, i.e. the policy's own draw (`metrics_policy`), and the best ATE
+    of the n (`metrics_oracle`: what a perfect ranker would get)."""
+    from arforcing.evaluation.planning import summarize
+
+    samples = []
+    for r in doc["samples"]:
+        per = r["proposals"]["metrics"][:n]
+        chosen = next(j for j in r["ranking"] if j < n)
+        first = {"positions": r["proposals"]["positions"][0], "yaw": r["proposals"]["yaw"][0]}
+        samples.append({"index": r["index"], "traj": r["traj"], "curr": r["curr"], "frames": r["frames"],
+                        "plan": first, "gt": r["gt"], "cost": r["cost"][:n], "chosen": chosen, "metrics": per[chosen],
+                        "proposals": {k: r["proposals"][k][:n] for k in ("positions", "yaw")},
+                        "metrics_policy": per[0], "metrics_oracle": min(per, key=lambda m: m["ate"])})
+    seed = doc["config"]["seed"]
+    horizons = {}
+    for seconds, entry in doc["horizons"].items():
+        recs = [s for s in samples if s["frames"] == entry["frames"]]
+        horizons[seconds] = {"frames": entry["frames"], "n": entry["n"], "n_excluded": entry["n_excluded"],
+                             **{g: summarize({m: [s[g][m] for s in recs] for m in recs[0][g]}, seed) if recs else {}
+                                for g in ("metrics", "metrics_policy", "metrics_oracle")}}
+    return {**doc, "mode": "policy_proposals", "n_proposals": n, "policy": policy, "horizons": horizons,
+            "samples": samples}
+
+
 def evaluate_world_policies_closed_loop(policies: dict[str, str | Path], root: str | Path, datasets: list[str],
                                         out_dir: str | Path, cfg, *, device: str = "cpu", progress: bool = False,
                                         command: str = "arforcing") -> dict[str, dict[str, Path]]:
     """Closed-loop JSONs of each policy driving the simulator, for each dataset: {dataset: {"GNM": path, ...}}.
     Output under OUT/<dataset>/<kind>_closed_loop/ (resumable like every closed-loop run)."""
-    from arforcing.evaluation.policy_planning import PolicyPlanner, evaluate_policy_closed_loop
+    from arforcing.evaluation.closed_loop import evaluate_closed_loop
+    from arforcing.evaluation.policy_planning import PolicyPlanner
 
     out: dict[str, dict[str, Path]] = {}
     for kind, path in policies.items():
         planner = PolicyPlanner(path, device=device)
         for dataset in datasets:
             where = Path(out_dir) / dataset / f"{kind}_closed_loop"
-            evaluate_policy_closed_loop(planner, root, dataset, where, cfg, progress=progress,
-                                        command=f"{command} (closed loop {POLICY_LABELS[kind]} {dataset})")
+            evaluate_closed_loop(planner, root, dataset, where, cfg, progress=progress,
+                                 command=f"{command} (closed loop {POLICY_LABELS[kind]} {dataset})")
             out.setdefault(dataset, {})[POLICY_LABELS[kind]] = where / f"closed_loop_{dataset}.json"
     return out
 
@@ -165,23 +246,23 @@ def evaluate_world_policies(
     `policies` maps "gnm" / "nomad" to a run or policy dir (either may be absent); the proposal
     rows need `world_model` (e.g. `evaluation.planning.planning_model(checkpoint, ...)`) and a
     NoMaD. Output under OUT/<dataset>/<row>/ (resumable like every planning run)."""
-    from arforcing.evaluation.policy_planning import PolicyPlanner, evaluate_policy_plan
+    from arforcing.evaluation.planning import model_cost
+    from arforcing.evaluation.policy_planning import PolicyPlanner
 
     loaded = {kind: PolicyPlanner(path, device=device) for kind, path in policies.items()}
-    common = dict(cost=cost, repeats=repeats, max_batch=max_batch, seed=seed, limit=limit, split=split,
-                  alexnet_weights=alexnet_weights, progress=progress)
+    common = dict(seed=seed, limit=limit, split=split, progress=progress)
     out: dict[str, dict[str, Path]] = {}
     for dataset in datasets:
         rows: dict[str, Path] = {}
         for kind, planner in loaded.items():
-            label = POLICY_LABELS[kind]
             where = Path(out_dir) / dataset / kind
-            (file,) = evaluate_policy_plan(planner, root, dataset, where, **common)
-            rows[label] = where / file
+            (file,) = policy_alone(planner, root, dataset, where, **common)
+            rows[POLICY_LABELS[kind]] = where / file
         if world_model is not None and "nomad" in loaded and samples:
             where = Path(out_dir) / dataset / "nomad_proposals"
-            evaluate_policy_plan(loaded["nomad"], root, dataset, where, world_model=world_model, samples=samples,
-                                 **common)
+            planning_cost = model_cost(world_model, cost, alexnet_weights=alexnet_weights)
+            policy_proposals(loaded["nomad"], world_model, planning_cost, samples, root, dataset, where,
+                             repeats=repeats, max_batch=max_batch, **common)
             for n in samples:
                 rows[f"NWM + NoMaD x{n}"] = where / f"plan_{dataset}_x{n}.json"
         out[dataset] = rows

@@ -5,14 +5,14 @@ the planner gets anywhere. Here the world is a simulator (`arforcing.world.sim.W
 starts at a pose of a held-out (test split) trajectory, the goal is the pose k frames later on the
 same trajectory (so it is reachable, and the logged path is a reference route), and
 
-    observe the last K true frames -> CEM plan (8 steps towards the goal image) -> execute the
-    first `execute` steps in the world -> observe the rendered frames -> re-plan ...
+    observe the true frames -> plan 8 steps towards the goal image (any `Planner`: CEM with the
+    world model, a policy, proposals ranked by a world model) -> execute the first `execute`
+    steps in the world -> observe the rendered frames -> re-plan ...
 
 until the goal is reached (position within `pos_tol` spacing units and yaw within `yaw_tol`
 radians, checked after every step) or the step budget (`budget_factor` x k) runs out. The goal
-image is the world's rendering at the goal pose; every decision uses the same terminal cost as
-open-loop planning (LPIPS or latent distance between the predicted frame 8 steps ahead and the
-goal image), so far goals are reached by repeated short decisions.
+image is the world's rendering at the goal pose; a world-model planner scores against it with the
+same terminal cost as open-loop planning, so far goals are reached by repeated short decisions.
 
 Per goal distance (2, 4, 8, 16 s = 8, 16, 32, 64 frames at 4 fps) it reports the success rate,
 SPL (success weighted by path length, Anderson et al. 2018: S * l / max(p, l) with l the
@@ -26,19 +26,15 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import asdict, dataclass, replace
-from functools import partial
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 import torch
-from PIL import Image
 
 from arforcing.data.format import DatasetPaths, Trajectory
-from arforcing.data.images import pil_to_model
 from arforcing.data.registry import get_dataset
 from arforcing.evaluation.planning import (
-    PlanningModel,
     horizon_frames,
     seed_for,
     split_trajectories,
@@ -48,23 +44,17 @@ from arforcing.evaluation.planning import (
 )
 from arforcing.evaluation.sharding import current_shard
 from arforcing.metrics.trajectory import wrap_angle
-from arforcing.planning.cem import CEMConfig, cem_plan
-from arforcing.planning.costs import PlanningCost, build_cost
-from arforcing.planning.parameterization import PlanPrior, get_parameterization, plan_prior
+from arforcing.planning.planner import Observation, Planner, PlanningInput, model_images
 from arforcing.utils.io import atomic_write_json
 from arforcing.utils.resume import ResumeStore
 
 SCHEMA = "arforcing.eval.closed_loop/1"
 DECISION_STEPS = 8  # planning horizon per decision (frames), as in open-loop planning
 
-# A policy driving instead of CEM: (world frames seen so far, oldest first; goal image; generator)
-# -> poses (N, 2) spacing units and yaw (N,) of the next steps in the robot's current frame.
-Decide = Callable[[list, np.ndarray, torch.Generator], tuple[np.ndarray, np.ndarray]]
-
 
 @dataclass(frozen=True)
 class ClosedLoopConfig:
-    """Everything that determines the numbers of a closed-loop run (goes into the JSON)."""
+    """What the evaluation fixes (goes into the JSON's config, with the planner's `settings()`)."""
 
     goals_s: tuple[float, ...] = (2, 4, 8, 16)
     episodes: int = 8  # per goal distance
@@ -72,10 +62,6 @@ class ClosedLoopConfig:
     budget_factor: float = 2.0  # step budget = ceil(budget_factor * goal frames)
     pos_tol: float = 2.0  # spacing units
     yaw_tol: float = math.pi / 6  # radians
-    param: str = "nwm"
-    cost: str = "lpips"
-    cem: CEMConfig = CEMConfig()
-    prior: PlanPrior | None = None
     seed: int = 0
     context_size: int = 4
     fps: float = 4.0
@@ -87,10 +73,12 @@ class ClosedLoopConfig:
         if self.episodes < 1 or self.budget_factor <= 0 or self.pos_tol <= 0 or self.yaw_tol <= 0:
             raise ValueError(f"episodes, budget_factor, pos_tol and yaw_tol must be positive: {self}")
 
-    def to_dict(self) -> dict:
-        out = asdict(self)
-        out["goals_s"] = list(self.goals_s)
-        return out
+    def to_dict(self, settings: dict) -> dict:
+        """The config as recorded: the episode rules, then how the planner plans, then the rest."""
+        out = {**asdict(self), "goals_s": list(self.goals_s)}
+        keys = list(out)
+        cut = keys.index("seed")
+        return {**{k: out[k] for k in keys[:cut]}, **settings, **{k: out[k] for k in keys[cut:]}}
 
 
 @dataclass(frozen=True)
@@ -126,55 +114,54 @@ def _in_frame(origin: np.ndarray, pose: np.ndarray) -> np.ndarray:
     return np.array([d[0] * c + d[1] * s, -d[0] * s + d[1] * c, float(wrap_angle(pose[2] - origin[2]))])
 
 
-class _Observer:
-    """Turns world frames into the model's latents (and goal representations for the cost)."""
+class EpisodeObservation(Observation):
+    """What a planner sees at a decision of an episode: every frame observed so far (`seen`, which
+    grows as the robot moves) and the goal rendering. Each frame is encoded once, when first asked
+    for, in the order observed; the k-th encoding of an episode (the goal's included) is seeded by
+    sha256(seed:observe:k), so a planner that asks in the same order gets the same latents."""
 
-    def __init__(self, model: PlanningModel, cost: PlanningCost, seed: int):
-        self.model, self.cost, self.seed = model, cost, seed
-        self.calls = 0
+    def __init__(self, seen: list[np.ndarray], goal: np.ndarray, seed: int):
+        super().__init__([], [goal], seed=seed)
+        self._frames = seen  # the list itself: the episode appends what the robot observes
+        self._encoded: list[torch.Tensor] = []
+        self._goal_latent: torch.Tensor | None = None
+        self._calls = 0
 
-    def image(self, frame: np.ndarray) -> torch.Tensor:
-        return pil_to_model(Image.fromarray(frame), self.model.image_size)[None].to(self.model.device)
+    def _encode(self, tokenizer, size: int, frame: np.ndarray, device) -> torch.Tensor:
+        self._calls += 1
+        gen = torch.Generator().manual_seed(seed_for(self.seed, "observe", self._calls))
+        return tokenizer.encode(model_images([frame], size, device), generator=gen)[0]
 
-    def latent(self, frame: np.ndarray) -> torch.Tensor:
-        self.calls += 1
-        gen = torch.Generator().manual_seed(seed_for(self.seed, "observe", self.calls))
-        return self.model.tokenizer.encode(self.image(frame), generator=gen)[0]
+    def latents(self, tokenizer, size: int, n: int, device) -> torch.Tensor:
+        while len(self._encoded) < len(self._frames):
+            self._encoded.append(self._encode(tokenizer, size, self._frames[len(self._encoded)], device))
+        return torch.stack([self._encoded[max(0, len(self._encoded) - n + i)] for i in range(n)])
 
-    def goal(self, frame: np.ndarray) -> torch.Tensor:
-        if self.cost.uses_images:
-            return self.cost.goal_from_image(self.image(frame))
-        return self.cost.goal_from_latent(self.latent(frame)[None])
+    def goal_latents(self, tokenizer, size: int, n: int, device) -> torch.Tensor:
+        if self._goal_latent is None:
+            self._goal_latent = self._encode(tokenizer, size, self._goals[0], device)
+        return self._goal_latent[None]
 
 
-def run_episode(world, model: PlanningModel, cost: PlanningCost, cfg: ClosedLoopConfig, prior: PlanPrior,
-                episode: Episode, traj: Trajectory, generator: torch.Generator, decide: Decide | None = None) -> dict:
-    """Drive one episode in `world` (see module doc); returns its record. Poses (`positions`/`yaw`
-    driven, `reference_*` the logged route, `goal` [x, y, yaw]) are in spacing units in the frame
-    of the start pose. With `decide` (a policy) it drives instead of CEM; `model` and `cost` are unused."""
+def run_episode(world, planner: Planner, cfg: ClosedLoopConfig, episode: Episode, traj: Trajectory,
+                generator: torch.Generator) -> dict:
+    """Drive one episode in `world` with `planner` (see module doc); returns its record. Poses
+    (`positions`/`yaw` driven, `reference_*` the logged route, `goal` [x, y, yaw]) are in spacing
+    units in the frame of the start pose."""
     spacing = world.spacing
     k, K = episode.goal_frames, cfg.context_size
     start, goal = _pose(traj, episode.start), _pose(traj, episode.start + k)
-    param = get_parameterization(cfg.param, DECISION_STEPS, world.spec)
     goal_frame = world.render(goal)
     frame, pose = world.reset(start_pose=start)
     seen = [world.render(_pose(traj, i)) for i in range(max(0, episode.start - K + 1), episode.start)] + [frame]
-    if decide is None:
-        obs = _Observer(model, cost, seed_for(cfg.seed, "episode", k, episode.index))
-        goal_repr = obs.goal(goal_frame)
-        context = [obs.latent(f) for f in seen]
+    obs = EpisodeObservation(seen, goal_frame, seed_for(cfg.seed, "episode", k, episode.index))
     budget = math.ceil(cfg.budget_factor * k)
     driven, collisions, decisions, steps = [pose.copy()], 0, 0, 0
     reached = world.goal_reached(pose, goal, cfg.pos_tol * spacing, cfg.yaw_tol)
     while not reached and steps < budget:
-        if decide is None:
-            plan = cem_plan(model.predict, cost, param, torch.stack(context[-K:])[None], goal_repr, cfg.cem,
-                            generator, prior)
-            plan_pos, plan_yaw = plan.positions[0].double().cpu().numpy(), plan.yaw[0].double().cpu().numpy()
-        else:
-            plan_pos, plan_yaw = decide(seen, goal_frame, generator)
+        (plan,) = planner.plan(PlanningInput([obs], DECISION_STEPS, generator, extras=False))
         decisions += 1
-        planned = [np.zeros(3)] + [np.array([*p, y]) for p, y in zip(plan_pos, plan_yaw)]
+        planned = [np.zeros(3)] + [np.array([*p, y]) for p, y in zip(plan.positions, plan.yaw)]
         for j in range(1, min(cfg.execute, len(planned) - 1) + 1):
             step = _in_frame(planned[j - 1], planned[j])  # planned motion in the robot's current frame
             frame, pose, collided = world.step(step, normalized=False)
@@ -182,8 +169,6 @@ def run_episode(world, model: PlanningModel, cost: PlanningCost, cfg: ClosedLoop
             steps += 1
             driven.append(pose.copy())
             seen.append(frame)
-            if decide is None:
-                context.append(obs.latent(frame))
             reached = world.goal_reached(pose, goal, cfg.pos_tol * spacing, cfg.yaw_tol)
             if reached or steps >= budget:
                 break
@@ -246,34 +231,25 @@ def world_factory_for(root: str | Path, dataset: str) -> Callable[[str], object]
 
 
 def evaluate_closed_loop(
-    model: PlanningModel, root: str | Path, dataset: str, out_dir: str | Path, cfg: ClosedLoopConfig, *,
-    splits: str | None = None, split: str = "test", alexnet_weights: str | None = None, lpips_module=None,
-    world_for: Callable[[str], object] | None = None, command: str | None = None, progress: bool = True,
-    driver=None,
+    planner: Planner, root: str | Path, dataset: str, out_dir: str | Path, cfg: ClosedLoopConfig, *,
+    splits: str | None = None, split: str = "test", world_for: Callable[[str], object] | None = None,
+    command: str | None = None, progress: bool = True,
 ) -> dict:
-    """Closed-loop evaluation; writes and returns `OUT/closed_loop_<dataset>.json` (docs/planning.md).
-    `driver` (with `identity`, `context_size` and a `decide` method, e.g. a policy planner) drives
-    instead of CEM with `model`, which may then be None."""
+    """Closed-loop evaluation of `planner`; writes and returns `OUT/closed_loop_<dataset>.json`
+    (docs/planning.md)."""
     from tqdm import tqdm
 
     spec = get_dataset(dataset, root=root)
-    get_parameterization(cfg.param, DECISION_STEPS, spec)
-    prior = cfg.prior or plan_prior(dataset, spec)
-    agent = driver or model
-    cfg = replace(cfg, prior=prior, context_size=agent.context_size, fps=spec.fps)
+    cfg = replace(cfg, context_size=planner.context_size, fps=spec.fps)
     frames = {s: horizon_frames(s, spec.fps, stride=1) for s in cfg.goals_s}
     trajs = split_trajectories(DatasetPaths(root, dataset, splits), split)
     world_for = world_for or world_factory_for(root, dataset)
     height, width = world_for(next(iter(trajs))).render(_pose(next(iter(trajs.values())), 0)).shape[:2]
-    if driver is None and width < model.image_size and height < model.image_size:
-        raise ValueError(f"the world renders {width}x{height} frames, smaller than the checkpoint's "
-                         f"{model.image_size}x{model.image_size} input: planning would upsample every frame")
-    cost = None if driver else build_cost(cfg.cost, decode=partial(model.tokenizer.decode, size=model.image_size),
-                                          alexnet_weights=alexnet_weights, device=model.device,
-                                          lpips_module=lpips_module)
-    episodes = {k: select_episodes(trajs, k, cfg.episodes, agent.context_size, cfg.seed) for k in frames.values()}
-    fingerprint = {"schema": SCHEMA, "model": stable_identity(agent.identity), "config": cfg.to_dict(),
-                   "dataset": dataset, "split": split, "cost": cost.name if cost else "none (policy)"}
+    planner.check_frames(width, height, "the world's rendered")
+    cost, settings = planner.cost, planner.settings()
+    episodes = {k: select_episodes(trajs, k, cfg.episodes, cfg.context_size, cfg.seed) for k in frames.values()}
+    fingerprint = {"schema": SCHEMA, "model": stable_identity(planner.identity), "config": cfg.to_dict(settings),
+                   "dataset": dataset, "split": split, "cost": cost.name if cost else None}
     store = ResumeStore(Path(out_dir) / f"closed_loop_{dataset}.work", fingerprint)
     shard = current_shard()  # under torchrun episode number j is rank j mod world_size's
     total = sum(len(v) for v in episodes.values())
@@ -288,10 +264,8 @@ def evaluate_closed_loop(
                 key = f"k{k}/{e.index}"
                 if not shard.owns(unit) or key in store:
                     continue
-                gen = torch.Generator(device=getattr(agent, "device", "cpu")).manual_seed(
-                    seed_for(cfg.seed, "closed_loop", k, e.index))
-                store.add({key: run_episode(world_for(e.traj), model, cost, cfg, prior, e, trajs[e.traj], gen,
-                                            decide=driver.decide if driver else None)})
+                gen = torch.Generator(device=planner.device).manual_seed(seed_for(cfg.seed, "closed_loop", k, e.index))
+                store.add({key: run_episode(world_for(e.traj), planner, cfg, e, trajs[e.traj], gen)})
                 bar.update(1)
     finally:
         bar.close()
@@ -306,8 +280,8 @@ def evaluate_closed_loop(
                              "mean_steps": float(np.mean([r["steps"] for r in recs])) if recs else None,
                              "metrics": summarize({n: [r["metrics"][n] for r in recs] for n in names}, cfg.seed)}
     out = {
-        "schema": SCHEMA, "dataset": {"name": dataset, **spec.to_dict()}, "split": split, "model": agent.identity,
-        "config": cfg.to_dict(), "cost": {"name": cost.name, "source": cost.source} if cost else None,
+        "schema": SCHEMA, "dataset": {"name": dataset, **spec.to_dict()}, "split": split, "model": planner.identity,
+        "config": cfg.to_dict(settings), "cost": {"name": cost.name, "source": cost.source} if cost else None,
         "horizons": summary,
         "seeds": {"seed": cfg.seed, "episodes": "numpy default_rng([seed, goal_frames]) choice",
                   "per_episode_generator": "sha256(seed:closed_loop:goal_frames:index) -> torch.Generator"},

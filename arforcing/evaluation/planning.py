@@ -1,51 +1,51 @@
 """Open-loop planning evaluation (paper: Trajectory Planning, Tables 4-5) -- `arforcing eval plan`.
 
 For every sample of the dataset's planning index (`navigation_eval.pkl`: context ends at frame t,
-4 context frames) and every horizon H = 4*s frames (s = 2, 4, 8, 16 seconds at 4 fps), the CEM
-planner picks actions with the world model in the loop and the planned poses are compared with the
-ground truth poses of frames t+1..t+H (ATE, RPE, PosErr, YawErr; `arforcing.metrics.trajectory`).
+4 context frames) and every horizon H = 4*s frames (s = 2, 4, 8, 16 seconds at 4 fps), a planner
+(`arforcing.planning.planner.Planner`: CEM with the world model in the loop, a policy, proposals
+ranked by a world model, or any other) plans H steps from the true frames up to t towards the
+goal frames, and the planned poses are compared with the ground truth poses of frames t+1..t+H
+(ATE, RPE, PosErr, YawErr; `arforcing.metrics.trajectory`).
 
-Longer horizons chain decisions: a decision plans 8 frames towards the ground-truth frame 8 frames
-ahead (the paper's "goal at +8, one decision per 8-frame stride"); decision j (j = 1..H/8) starts
-from the context the previous decision left *in imagination* -- the world model's rollout of the
-chosen actions -- and targets the frame at t+8j; its poses are composed onto the end pose of
-decision j-1. So a 16 s plan is 8 decisions with no real observation after t: the model's own
-predictions feed every later decision, exactly the regime where rollout drift matters.
+The goals of a horizon are the frames 8 apart (t+8, t+16, ..., t+H): the paper's "goal at +8, one
+decision per 8-frame stride". CEM chains its decisions: decision j starts from the context the
+previous one left *in imagination* -- the world model's rollout of the chosen actions -- so a 16 s
+plan is 8 decisions with no real observation after t, exactly the regime where rollout drift matters.
 
-With `--proposals FILE` the planner does not search: it scores given candidate trajectories (e.g.
-NoMaD samples, the paper's "NWM + NoMaD xN") by the same cost and reports the chosen one's metrics
-(`load_proposals` documents the file format; see also docs/planning.md).
+A planner that chose among candidates (`Plan.candidates`, e.g. NoMaD samples ranked by the world
+model, the paper's "NWM + NoMaD xN", or a proposals file: `proposal_samples`) is also scored on its
+first candidate (`metrics_first`) and on the best one (`metrics_oracle`, lowest ATE).
 
 Runs are resumable: every finished batch of samples is written atomically as a shard under
-`OUT/plan_<dataset>.work/`, next to a fingerprint of the run's configuration (`run.json`); a rerun
-with the same configuration skips what is there, a different configuration is refused.
+`OUT/<name>.work/`, next to a fingerprint of the run's configuration (`run.json`); a rerun with the
+same configuration skips what is there, a different configuration is refused.
 
-The samples, frames and model interface are in `planning_data`; the command line (`eval plan`,
-`eval closed-loop`) is `arforcing.commands._eval_plan`, which imports this module only when a command runs.
+The samples and frames are in `planning_data`; the command line (`eval plan`, `eval closed-loop`)
+is `arforcing.commands._eval_plan`, which imports this module only when a command runs.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from functools import partial
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 import torch
+from PIL import Image
 from tqdm import tqdm
 
-from arforcing.data.format import DataFormatError, DatasetPaths
-from arforcing.data.registry import DatasetSpec, get_dataset
+from arforcing.data.actions import relative_poses
+from arforcing.data.format import DataFormatError, DatasetPaths, Trajectory
+from arforcing.data.registry import get_dataset
 from arforcing.evaluation.planning_data import (
     DECISION_STRIDE,
-    FramePlanningData,
-    PlanningData,
-    PlanningModel,
     PlanTask,
-    check_compatible,
+    SampleObservation,
     evenly_spaced,
+    goal_indices,
     horizon_frames,
     load_planning_tasks,
     seed_for,
@@ -54,17 +54,10 @@ from arforcing.evaluation.planning_data import (
 from arforcing.evaluation.sharding import current_shard
 from arforcing.evaluation.stats import bootstrap_means
 from arforcing.metrics.trajectory import trajectory_metrics
-from arforcing.planning.cem import CEMConfig, Predictor, plan_open_loop, rank_proposals
-from arforcing.planning.costs import PlanningCost, build_cost
-from arforcing.planning.parameterization import (
-    Parameterization,
-    PlanPrior,
-    Proposals,
-    get_parameterization,
-    load_proposals,
-    plan_prior,
-    proposal_actions,
-)
+from arforcing.planning.cem import CEMConfig, CEMPlanner
+from arforcing.planning.costs import build_cost
+from arforcing.planning.parameterization import PlanPrior, Proposals, get_parameterization, plan_prior
+from arforcing.planning.planner import Plan, Planner, PlanningInput, PlanningModel, rounded
 from arforcing.utils.io import atomic_write_json
 from arforcing.utils.resume import ResumeStore
 
@@ -74,22 +67,61 @@ DEFAULT_HORIZONS_S = (2, 4, 8, 16)
 # ============================================================================ the evaluation run
 @dataclass(frozen=True)
 class PlanEvalConfig:
-    """Everything that determines the numbers of an open-loop planning run (goes into the JSON)."""
+    """What the evaluation fixes (goes into the JSON's config, with the planner's `settings()`)."""
 
     horizons_s: tuple[float, ...] = DEFAULT_HORIZONS_S
-    param: str = "nwm"
-    cost: str = "lpips"
-    cem: CEMConfig = CEMConfig()
-    prior: PlanPrior | None = None
     seed: int = 0
     batch_size: int = 1
     context_size: int = 4
     fps: float = 4.0
 
-    def to_dict(self) -> dict:
+    def to_dict(self, settings: dict) -> dict:
+        """The config as recorded: horizons, then how the planner plans, then the rest."""
         out = asdict(self)
-        out["horizons_s"] = list(self.horizons_s)
-        return out
+        return {"horizons_s": list(self.horizons_s), **settings, **{k: v for k, v in out.items() if k != "horizons_s"}}
+
+
+@dataclass
+class PlanSamples:
+    """The samples of a run: tasks per horizon (frames), the trajectories, and the index info (JSON)."""
+
+    by_horizon: dict[int, list[PlanTask]]
+    trajs: dict[str, Trajectory]
+    info: dict
+    n_tasks: int  # before samples whose trajectory ends too early were excluded per horizon
+
+
+def index_samples(paths: DatasetPaths, context_size: int, horizons_s: tuple[float, ...], fps: float, *,
+                  split: str = "test", index: str | None = None, limit: int | None = None) -> PlanSamples:
+    """The planning index's samples (`load_planning_tasks`) per horizon; a horizon no sample reaches
+    is an error (it would be reported with no samples, as if it were scored)."""
+    tasks, trajs, info = load_planning_tasks(paths, context_size, split=split, index=index, limit=limit)
+    frames = [horizon_frames(s, fps) for s in horizons_s]
+    by_h = {h: [t for t in tasks if t.curr + h < trajs[t.traj].n_frames] for h in frames}
+    for seconds, h in zip(horizons_s, frames):
+        if not by_h[h]:
+            room = max((trajs[t.traj].n_frames - 1 - t.curr for t in tasks), default=0)
+            raise ValueError(
+                f"--horizons {seconds:g}: a {seconds:g} s horizon is {h} frames at {fps:g} fps, but no sample "
+                f"of {info['source']} ({len(tasks)} samples) has more than {room} frames after its current "
+                f"frame, so nothing could be scored; choose a horizon of at most {room / fps:g} s")
+    return PlanSamples(by_h, trajs, info, len(tasks))
+
+
+def proposal_samples(paths: DatasetPaths, proposals: Proposals, source: str, context_size: int, *,
+                     split: str = "test", limit: int | None = None) -> PlanSamples:
+    """The samples of a proposals file (`load_proposals`): one per row, its horizon the proposals'
+    length; a row needing frames outside its trajectory is an error."""
+    trajs = split_trajectories(paths, split)
+    n = proposals.positions.shape[2]
+    tasks = [PlanTask(i, t, c) for i, (t, c) in enumerate(zip(proposals.trajs, proposals.currs))]
+    for t in tasks:
+        if t.traj not in trajs or t.curr - context_size + 1 < 0 or t.curr + n >= trajs[t.traj].n_frames:
+            raise DataFormatError(f"{source}: sample {t.index} ({t.traj!r}, curr {t.curr}) needs frames "
+                                  f"{t.curr - context_size + 1}..{t.curr + n} of a trajectory of the {split!r} split")
+    tasks = evenly_spaced(tasks, limit)
+    info = {"source": str(source), "split": split, "n_samples": len(tasks), "n_proposals": proposals.positions.shape[1]}
+    return PlanSamples({n: tasks}, trajs, info, len(tasks))
 
 
 def stable_identity(identity: dict) -> dict:
@@ -109,11 +141,42 @@ def _metrics(plan_pos: np.ndarray, plan_yaw: np.ndarray, gt: np.ndarray) -> dict
     return trajectory_metrics(plan_pos, plan_yaw[-1], gt[:, :2], gt[-1, 2]).to_dict()
 
 
-def _rounded(x: np.ndarray) -> list:
-    return np.round(np.asarray(x, dtype=np.float64), 6).tolist()
+def plan_record(t: PlanTask, h: int, plan: Plan, gt: np.ndarray) -> dict:
+    """A sample's record: the plan's metrics, its extras, its candidates (each scored) and poses."""
+    rec = {"index": t.index, "traj": t.traj, "curr": t.curr, "frames": h,
+           "metrics": _metrics(plan.positions, plan.yaw, gt), **plan.extras}
+    c = plan.candidates
+    if c is not None:
+        per = [_metrics(c.positions[j], c.yaw[j], gt) for j in range(len(c.cost))]
+        rec.update(chosen=c.ranking[0], cost=rounded(c.cost), ranking=c.ranking, metrics_first=per[0],
+                   metrics_oracle=min(per, key=lambda m: m["ate"]),
+                   proposals={"positions": rounded(c.positions), "yaw": rounded(c.yaw), "metrics": per})
+    rec["plan"] = {"positions": rounded(plan.positions), "yaw": rounded(plan.yaw)}
+    rec["gt"] = {"positions": rounded(gt[:, :2]), "yaw": rounded(gt[:, 2])}
+    return rec
 
 
 Solver = Callable[[list[PlanTask], int, torch.Generator], list[dict]]
+
+
+def planner_solver(planner: Planner, samples: PlanSamples, spec, seed: int) -> Solver:
+    """Solver for `run_planning_eval`: `planner` on each batch, every plan scored against the log."""
+
+    def solve(batch: list[PlanTask], h: int, gen: torch.Generator) -> list[dict]:
+        obs = [SampleObservation(samples.trajs[t.traj], t.curr, goal_indices(t.curr, h), seed=seed, key=t.index)
+               for t in batch]
+        plans = planner.plan(PlanningInput(obs, h, gen))
+        out = []
+        for t, plan in zip(batch, plans):
+            if len(plan.positions) != h:
+                raise ValueError(f"the {planner.mode} planner planned {len(plan.positions)} steps of a "
+                                 f"{h}-step horizon")
+            tr = samples.trajs[t.traj]
+            gt = relative_poses(tr.position, tr.yaw, t.curr, list(range(t.curr + 1, t.curr + h + 1)), spec)
+            out.append(plan_record(t, h, plan, gt))
+        return out
+
+    return solve
 
 
 def run_planning_eval(
@@ -123,11 +186,12 @@ def run_planning_eval(
     store: ResumeStore,
     *,
     device: torch.device,
-    metric_groups: tuple[str, ...] = ("metrics",),
     progress: bool = True,
 ) -> dict[str, dict]:
     """Run `solve(batch, H, generator) -> records` over every not-yet-finished batch; return the
-    per-horizon summary {str(seconds): {...}} built from all records (old and new).
+    per-horizon summary {str(seconds): {...}} built from all records (old and new): every metric
+    group of the records (`metrics`, and `metrics_first` / `metrics_oracle` where plans had
+    candidates), and `decisions` where the records have per-decision costs.
 
     Batches are consecutive runs of `config.batch_size` tasks of one horizon; a batch's generator
     is seeded from (seed, H, first index), so a resumed run computes what an uninterrupted one would.
@@ -159,73 +223,16 @@ def run_planning_eval(
     summary = {}
     for h, tasks in tasks_by_horizon.items():
         recs = [store.records[f"h{h}/{t.index}"] for t in tasks if f"h{h}/{t.index}" in store]
-        entry: dict = {"frames": h, "decisions": h // DECISION_STRIDE, "n": len(recs)}
-        for group in metric_groups:
-            names = recs[0][group].keys() if recs else ()
+        entry: dict = {"frames": h}
+        if recs and "decision_cost" in recs[0]:
+            entry["decisions"] = len(recs[0]["decision_cost"])
+        entry["n"] = len(recs)
+        for group in [g for g in ("metrics", "metrics_first", "metrics_oracle") if recs and g in recs[0]]:
+            names = recs[0][group].keys()
             entry[group] = summarize({n: [r[group][n] for r in recs] for n in names}, config.seed)
         summary[f"{h / config.fps:g}"] = entry
     return summary
 
-
-def cem_solver(
-    predict: Predictor, cost: PlanningCost, param_factory: Callable[[int], Parameterization],
-    data: PlanningData, config: PlanEvalConfig, prior: PlanPrior, device: torch.device,
-) -> Solver:
-    """Solver for `run_planning_eval`: chained CEM decisions (`plan_open_loop`) per batch."""
-    k = config.context_size
-
-    def solve(batch: list[PlanTask], h: int, gen: torch.Generator) -> list[dict]:
-        m = h // DECISION_STRIDE
-        x_cond = torch.stack([data.latents(t.traj, list(range(t.curr - k + 1, t.curr + 1))) for t in batch]).to(device)
-        goal_idx = [[t.curr + DECISION_STRIDE * (j + 1) for j in range(m)] for t in batch]
-        goals = torch.stack([data.goals(cost, t.traj, g) for t, g in zip(batch, goal_idx)]).to(device)
-        plan = plan_open_loop(predict, cost, param_factory(DECISION_STRIDE), config.cem, x_cond, goals, prior, gen)
-        out = []
-        for i, t in enumerate(batch):
-            gt = data.gt_poses(t.traj, t.curr, list(range(t.curr + 1, t.curr + h + 1)))
-            pos, yaw = plan.positions[i].double().cpu().numpy(), plan.yaw[i].double().cpu().numpy()
-            out.append({
-                "index": t.index, "traj": t.traj, "curr": t.curr, "frames": h,
-                "metrics": _metrics(pos, yaw, gt),
-                "decision_cost": _rounded(plan.decision_cost[i].cpu()),
-                "final_cost": _rounded(plan.final_cost[i].cpu()),
-                "plan": {"positions": _rounded(pos), "yaw": _rounded(yaw)},
-                "gt": {"positions": _rounded(gt[:, :2]), "yaw": _rounded(gt[:, 2])},
-            })
-        return out
-
-    return solve
-
-
-def proposals_solver(
-    predict: Predictor, cost: PlanningCost, data: PlanningData, proposals: Proposals,
-    config: PlanEvalConfig, spec: DatasetSpec, device: torch.device,
-) -> Solver:
-    """Solver for `run_planning_eval`: rank each sample's proposals by the world-model cost."""
-    k = config.context_size
-
-    def solve(batch: list[PlanTask], h: int, gen: torch.Generator) -> list[dict]:
-        sel = [t.index for t in batch]  # proposal tasks are indexed by their row in the file
-        pos, yaw = proposals.positions[sel], proposals.yaw[sel]
-        actions = torch.as_tensor(proposal_actions(pos, yaw, spec), dtype=torch.float32, device=device)
-        x_cond = torch.stack([data.latents(t.traj, list(range(t.curr - k + 1, t.curr + 1))) for t in batch]).to(device)
-        goal = torch.cat([data.goals(cost, t.traj, [t.curr + h]) for t in batch]).to(device)
-        ranked = rank_proposals(predict, cost, x_cond, goal, actions, config.cem.repeats, gen, config.cem.max_batch)
-        out = []
-        for i, t in enumerate(batch):
-            gt = data.gt_poses(t.traj, t.curr, list(range(t.curr + 1, t.curr + h + 1)))
-            per = [_metrics(pos[i, j], yaw[i, j], gt) for j in range(pos.shape[1])]
-            chosen = int(ranked.chosen[i])
-            out.append({
-                "index": t.index, "traj": t.traj, "curr": t.curr, "frames": h,
-                "chosen": chosen, "cost": _rounded(ranked.cost[i].cpu()),
-                "metrics": per[chosen], "metrics_first": per[0],
-                "metrics_oracle": min(per, key=lambda m: m["ate"]),
-                "gt": {"positions": _rounded(gt[:, :2]), "yaw": _rounded(gt[:, 2])},
-            })
-        return out
-
-    return solve
 
 # ============================================================================ the whole evaluation
 SCHEMA = "arforcing.eval.plan/1"
@@ -240,79 +247,68 @@ def versions() -> dict:
 
 
 def evaluate_plan(
-    model: PlanningModel, root: str | Path, dataset: str, out_dir: str | Path, config: PlanEvalConfig, *,
+    planner: Planner, root: str | Path, dataset: str, out_dir: str | Path, config: PlanEvalConfig, *,
     splits: str | None = None, split: str = "test", index: str | None = None, limit: int | None = None,
-    proposals: str | Path | None = None, alexnet_weights: str | None = None, lpips_module=None,
+    samples: PlanSamples | None = None, index_context: int | None = None, name: str | None = None,
     command: str | None = None, progress: bool = True,
 ) -> dict:
-    """Open-loop planning evaluation; writes and returns `OUT/plan_<dataset>.json` (schema in
-    docs/planning.md). Everything that can be wrong with the input fails before the long loop."""
+    """Open-loop evaluation of `planner`; writes and returns `OUT/<name>.json` (default
+    `plan_<dataset>`; schema in docs/planning.md). The samples are the planning index's for
+    `config.horizons_s`, valid for `index_context` context frames (default: the planner's K), or
+    `samples` (e.g. `proposal_samples`). Everything that can be wrong with the input fails before
+    the long loop."""
     spec = get_dataset(dataset, root=root)
-    param_factory = lambda n: get_parameterization(config.param, n, spec)  # noqa: E731 (validated next)
-    param_factory(DECISION_STRIDE)
-    prior = config.prior or plan_prior(dataset, spec)
-    config = replace(config, prior=prior, context_size=model.context_size, fps=spec.fps)
+    config = PlanEvalConfig(config.horizons_s, config.seed, config.batch_size, planner.context_size, spec.fps)
     paths = DatasetPaths(root, dataset, splits)
-    if proposals is not None:
-        props = load_proposals(proposals, dataset)
-        trajs = split_trajectories(paths, split)
-        n = props.positions.shape[2]
-        tasks = [PlanTask(i, t, c) for i, (t, c) in enumerate(zip(props.trajs, props.currs))]
-        for t in tasks:
-            if t.traj not in trajs or t.curr - model.context_size + 1 < 0 or t.curr + n >= trajs[t.traj].n_frames:
-                raise DataFormatError(f"{proposals}: sample {t.index} ({t.traj!r}, curr {t.curr}) needs frames "
-                                      f"{t.curr - model.context_size + 1}..{t.curr + n} of a trajectory of the "
-                                      f"{split!r} split")
-        tasks = evenly_spaced(tasks, limit)
-        tasks_by_h = {n: tasks}
-        info = {"source": str(proposals), "split": split, "n_samples": len(tasks),
-                "n_proposals": props.positions.shape[1]}
-    else:
-        tasks, trajs, info = load_planning_tasks(paths, model.context_size, split=split, index=index, limit=limit)
-        frames = [horizon_frames(s, spec.fps) for s in config.horizons_s]
-        tasks_by_h = {h: [t for t in tasks if t.curr + h < trajs[t.traj].n_frames] for h in frames}
-        for seconds, h in zip(config.horizons_s, frames):
-            if not tasks_by_h[h]:  # an empty horizon would be reported with no samples, as if it were scored
-                room = max((trajs[t.traj].n_frames - 1 - t.curr for t in tasks), default=0)
-                raise ValueError(
-                    f"--horizons {seconds:g}: a {seconds:g} s horizon is {h} frames at {spec.fps:g} fps, but no sample "
-                    f"of {info['source']} ({len(tasks)} samples) has more than {room} frames after its current "
-                    f"frame, so nothing could be scored; choose a horizon of at most {room / spec.fps:g} s")
-    check_compatible(model, trajs, dataset)
-    cost = build_cost(config.cost, decode=partial(model.tokenizer.decode, size=model.image_size),
-                      alexnet_weights=alexnet_weights, device=model.device, lpips_module=lpips_module)
-    data = FramePlanningData(trajs, spec, model, config.seed)
+    samples = samples or index_samples(paths, index_context or planner.context_size, config.horizons_s, spec.fps,
+                                       split=split, index=index, limit=limit)
+    with Image.open(next(iter(samples.trajs.values())).frame_path(0)) as img:
+        planner.check_frames(*img.size, f"dataset {dataset!r}")
+    name = name or f"plan_{dataset}"
     out_dir = Path(out_dir)
-    mode = "proposals" if proposals is not None else "cem"
-    fingerprint = {"schema": SCHEMA, "mode": mode, "model": stable_identity(model.identity), "config": config.to_dict(),
-                   "dataset": dataset, "index": info["source"], "cost": cost.name}
-    store = ResumeStore(out_dir / f"plan_{dataset}.work", fingerprint)
-    if mode == "cem":
-        solve = cem_solver(model.predict, cost, param_factory, data, config, prior, model.device)
-        groups = ("metrics",)
-    else:
-        solve = proposals_solver(model.predict, cost, data, props, config, spec, model.device)
-        groups = ("metrics", "metrics_first", "metrics_oracle")
-    summary = run_planning_eval(solve, tasks_by_h, config, store, device=model.device, metric_groups=groups,
-                                progress=progress)
-    for h, entry in zip(tasks_by_h, summary.values()):
-        entry["n_excluded"] = len(tasks) - len(tasks_by_h[h])  # samples whose trajectory ends before t+H
-        if mode == "proposals":
-            entry.pop("decisions")  # proposals are scored whole, not as 8-frame decisions
+    cost = planner.cost
+    settings = planner.settings()
+    fingerprint = {"schema": SCHEMA, "mode": planner.mode, "model": stable_identity(planner.identity),
+                   "config": config.to_dict(settings), "dataset": dataset, "index": samples.info["source"],
+                   "cost": cost.name if cost else None}
+    store = ResumeStore(out_dir / f"{name}.work", fingerprint)
+    summary = run_planning_eval(planner_solver(planner, samples, spec, config.seed), samples.by_horizon, config,
+                                store, device=planner.device, progress=progress)
+    for h, entry in zip(samples.by_horizon, summary.values()):
+        entry["n_excluded"] = samples.n_tasks - len(samples.by_horizon[h])  # trajectories ending before t+H
     out = {
-        "schema": SCHEMA, "mode": mode, "dataset": {"name": dataset, **spec.to_dict()}, "model": model.identity,
-        "config": config.to_dict(), "cost": {"name": cost.name, "source": cost.source},
-        "index": info, "horizons": summary,
+        "schema": SCHEMA, "mode": planner.mode, "dataset": {"name": dataset, **spec.to_dict()},
+        "model": planner.identity, "config": config.to_dict(settings),
+        "cost": {"name": cost.name, "source": cost.source} if cost else None,
+        "index": samples.info, "horizons": summary,
         "seeds": {"seed": config.seed, "per_batch_generator": "sha256(seed:frames:first_index) -> torch.Generator",
                   "encode": "sha256(seed:encode:traj:frames)", "bootstrap_seed": config.seed},
         "command": command, "versions": versions(), "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "samples": [store.records[f"h{h}/{t.index}"] for h, ts in tasks_by_h.items() for t in ts],
+        "samples": [store.records[f"h{h}/{t.index}"] for h, ts in samples.by_horizon.items() for t in ts],
     }
     shard = current_shard()
     if shard.is_main:
-        atomic_write_json(out_dir / f"plan_{dataset}.json", out)
+        atomic_write_json(out_dir / f"{name}.json", out)
     shard.barrier()
     return out
+
+
+# ============================================================================ building the CEM planner
+def cem_planner(model: PlanningModel, dataset: str, *, root: str | Path | None = None, param: str = "nwm",
+                cost: str = "lpips", cem: CEMConfig = CEMConfig(), prior: PlanPrior | None = None,
+                alexnet_weights: str | None = None, lpips_module=None) -> CEMPlanner:
+    """CEM with `model` on `dataset`: decisions of 8 steps of parameterisation `param`, the
+    dataset's prior (`plan_prior`) unless `prior`, the terminal cost `cost` (`build_cost`)."""
+    spec = get_dataset(dataset, root=root)
+    parameterization = get_parameterization(param, DECISION_STRIDE, spec)
+    planning_cost = model_cost(model, cost, alexnet_weights=alexnet_weights, lpips_module=lpips_module)
+    return CEMPlanner(model, planning_cost, cem, parameterization, prior or plan_prior(dataset, spec))
+
+
+def model_cost(model: PlanningModel, cost: str, *, alexnet_weights: str | None = None, lpips_module=None):
+    """The terminal cost `cost` (`build_cost`) on `model`'s frames (decoded at its image size)."""
+    return build_cost(cost, decode=partial(model.tokenizer.decode, size=model.image_size),
+                      alexnet_weights=alexnet_weights, device=model.device, lpips_module=lpips_module)
 
 
 # ============================================================================ loading a checkpoint

@@ -1,28 +1,23 @@
 """What an open-loop planning evaluation runs on: its samples (`PlanTask`, read from the planning
-index and checked against the split), the frames and latents of those samples (`PlanningData`,
-`FramePlanningData`) and the world model as planning sees it (`PlanningModel`).
+index and checked against the split) and what a planner sees of one (`SampleObservation`: the
+frames on disk, their latents seeded by the frames' identity).
 
 `arforcing.evaluation.planning` runs the evaluation on these; the closed-loop evaluation shares
-`PlanningModel`, `seed_for`, `split_trajectories` and `horizon_frames`.
+`seed_for`, `split_trajectories` and `horizon_frames`.
 """
 
 from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass
-from typing import Protocol
 
 import numpy as np
 import torch
-from PIL import Image
 
-from arforcing.data.actions import relative_poses
 from arforcing.data.format import DataFormatError, DatasetPaths, Trajectory, read_eval_index
-from arforcing.data.images import load_frames
-from arforcing.data.registry import DatasetSpec
+from arforcing.data.images import load_frames, open_rgb
 from arforcing.data.split import load_split_trajectories
-from arforcing.planning.cem import Predictor
-from arforcing.planning.costs import PlanningCost
+from arforcing.planning.planner import Observation
 
 DECISION_STRIDE = 8  # frames per planning decision (paper appendix: stride 8, goal at +8)
 
@@ -48,19 +43,6 @@ class PlanTask:
     curr: int
 
 
-class PlanningData(Protocol):
-    """What the evaluation reads (see `FramePlanningData`)."""
-
-    def latents(self, traj: str, indices: list[int]) -> torch.Tensor:
-        """(N, C, h, w) latents of frames `indices`."""
-
-    def goals(self, cost: PlanningCost, traj: str, indices: list[int]) -> torch.Tensor:
-        """(N, ...) goal representations of frames `indices`, prepared for `cost`."""
-
-    def gt_poses(self, traj: str, curr: int, indices: list[int]) -> np.ndarray:
-        """(N, 3) poses of frames `indices` in frame `curr`: x, y in spacing units, wrapped dyaw."""
-
-
 def seed_for(seed: int, *parts: object) -> int:
     """A 63-bit seed derived from the run seed and a key (horizon, sample index, ...): a sample's
     randomness does not depend on which other samples ran before it (resume-safe)."""
@@ -68,43 +50,48 @@ def seed_for(seed: int, *parts: object) -> int:
     return int.from_bytes(digest[:8], "little") >> 1
 
 
-@dataclass
-class PlanningModel:
-    """A world model as planning sees it: latent-level `predict`, its tokenizer and geometry.
-    `identity` (checkpoint path, weights hash, sampler, ...) goes into the output JSON."""
+class SampleObservation(Observation):
+    """A planning sample as a planner sees it: frames of `traj` up to `curr` (clamped at frame 0)
+    and the goal frames `goal_indices`, read from disk. Latents of a group of frames are one
+    posterior draw seeded by sha256(seed:encode:traj:frame indices), so they are reproducible and
+    do not depend on which samples ran before; `key` is the sample's index."""
 
-    predict: Predictor
-    tokenizer: object
-    image_size: int
-    context_size: int
-    latent_shape: tuple[int, int, int]
-    device: torch.device
-    identity: dict
+    def __init__(self, traj: Trajectory, curr: int, goal_indices: list[int], *, seed: int, key: int):
+        self.traj, self.curr, self.goal_indices, self.seed, self.key = traj, curr, goal_indices, seed, key
+
+    def _indices(self, n: int) -> list[int]:
+        return [max(0, self.curr - n + 1 + i) for i in range(n)]
+
+    def _read(self, indices: list[int]) -> list[np.ndarray]:
+        return [np.asarray(open_rgb(self.traj.frame_path(i))) for i in indices]
+
+    def frames(self, n: int) -> list[np.ndarray]:
+        return self._read(self._indices(n))
+
+    def goals(self, n: int | None = None) -> list[np.ndarray]:
+        return self._read(self.goal_indices if n is None else self.goal_indices[-n:])
+
+    def images(self, n: int, size: int, device) -> torch.Tensor:
+        return load_frames([self.traj.frame_path(i) for i in self._indices(n)], size).to(device)
+
+    def goal_images(self, n: int, size: int, device) -> torch.Tensor:
+        return load_frames([self.traj.frame_path(i) for i in self.goal_indices[-n:]], size).to(device)
+
+    def _encode(self, tokenizer, size: int, indices: list[int], device) -> torch.Tensor:
+        gen = torch.Generator().manual_seed(seed_for(self.seed, "encode", self.traj.name, *indices))
+        return tokenizer.encode(load_frames([self.traj.frame_path(i) for i in indices], size).to(device),
+                                generator=gen)
+
+    def latents(self, tokenizer, size: int, n: int, device) -> torch.Tensor:
+        return self._encode(tokenizer, size, self._indices(n), device)
+
+    def goal_latents(self, tokenizer, size: int, n: int, device) -> torch.Tensor:
+        return self._encode(tokenizer, size, self.goal_indices[-n:], device)
 
 
-class FramePlanningData:
-    """`PlanningData` over trajectories on disk: JPEG frames through the image pipeline, encoded
-    with the model's tokenizer (posterior draws seeded by the frames' identity, so reproducible)."""
-
-    def __init__(self, trajs: dict[str, Trajectory], spec: DatasetSpec, model: PlanningModel, seed: int = 0):
-        self.trajs, self.spec, self.model, self.seed = trajs, spec, model, seed
-
-    def _images(self, traj: str, indices: list[int]) -> torch.Tensor:
-        t = self.trajs[traj]
-        return load_frames([t.frame_path(i) for i in indices], self.model.image_size)
-
-    def latents(self, traj: str, indices: list[int]) -> torch.Tensor:
-        gen = torch.Generator().manual_seed(seed_for(self.seed, "encode", traj, *indices))
-        return self.model.tokenizer.encode(self._images(traj, indices).to(self.model.device), generator=gen)
-
-    def goals(self, cost: PlanningCost, traj: str, indices: list[int]) -> torch.Tensor:
-        if cost.uses_images:
-            return cost.goal_from_image(self._images(traj, indices).to(self.model.device))
-        return cost.goal_from_latent(self.latents(traj, indices))
-
-    def gt_poses(self, traj: str, curr: int, indices: list[int]) -> np.ndarray:
-        t = self.trajs[traj]
-        return relative_poses(t.position, t.yaw, curr, indices, self.spec)
+def goal_indices(curr: int, horizon: int, stride: int = DECISION_STRIDE) -> list[int]:
+    """The goals of a horizon: the frame after every decision stride, and the final frame."""
+    return list(range(curr + stride, curr + horizon, stride)) + [curr + horizon]
 
 
 def evenly_spaced(items: list, limit: int | None) -> list:
@@ -164,17 +151,3 @@ def load_planning_tasks(
     n_index = len(tasks)
     tasks = evenly_spaced(tasks, limit)
     return tasks, trajs, {"source": source, "split": split, "n_index_entries": n_index, "n_samples": len(tasks)}
-
-
-def check_compatible(model: PlanningModel, trajs: dict[str, Trajectory], dataset: str) -> None:
-    """Refuse a checkpoint whose input the dataset cannot feed (before any long work)."""
-    first = next(iter(trajs.values()))
-    with Image.open(first.frame_path(0)) as img:
-        width, height = img.size
-    if width < model.image_size and height < model.image_size:
-        raise ValueError(f"dataset {dataset!r} frames are {width}x{height}, smaller than the checkpoint's "
-                         f"{model.image_size}x{model.image_size} input: planning would upsample every frame")
-    got = tuple(model.tokenizer.latent_shape(model.image_size))
-    if got != tuple(model.latent_shape):
-        raise ValueError(f"tokenizer latents {got} at {model.image_size} px do not match the checkpoint's "
-                         f"input {tuple(model.latent_shape)}")

@@ -10,21 +10,30 @@ engine as one batch (optionally split into chunks of `max_batch` to bound memory
 Paper / NWM defaults: M = 120 candidates, E = 5 elites, R = 3 repeats, horizon 8, 1 iteration.
 
 `plan_open_loop` chains several decisions in imagination (each starts from the world model's
-rollout of the previous decision's chosen actions); `rank_proposals` scores given action
-sequences instead of searching (the paper's "NWM + NoMaD xN").
+rollout of the previous decision's chosen actions); `CEMPlanner` offers both as a `Planner`
+(`arforcing.planning.planner`).
 Randomness: one explicit torch.Generator drives the candidate draws and the rollouts, so a plan
 is a function of (inputs, config, generator state).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Callable
 
 import torch
 
 from arforcing.planning.costs import PlanningCost
 from arforcing.planning.parameterization import Parameterization, PlanPrior, compose_poses
+from arforcing.planning.planner import (
+    Plan,
+    PlanningInput,
+    PlanningModel,
+    check_model_frames,
+    check_model_latents,
+    goal_representation,
+    rounded,
+)
 
 # predict(x_cond (B, K, C, h, w), actions (B, N, 3), generator) -> latents (B, N, C, h, w)
 Predictor = Callable[[torch.Tensor, torch.Tensor, torch.Generator], torch.Tensor]
@@ -252,27 +261,43 @@ def plan_open_loop(
     )
 
 
-@dataclass
-class RankedProposals:
-    """`rank_proposals` outcome for S samples with M proposals: cost (S, M) mean over repeats,
-    chosen (S,) index of the lowest cost."""
+class CEMPlanner:
+    """CEM with `world_model` in the loop under `cost` (a `Planner`): decisions of `param.horizon`
+    steps; a horizon of m decisions chains them in imagination (`plan_open_loop`) towards the m
+    goals of each observation. Records per sample `decision_cost` and `final_cost` (the cost of one
+    rollout of each chosen decision); without extras a single decision skips that rollout."""
 
-    cost: torch.Tensor
-    chosen: torch.Tensor
-    rollout_frames: int
+    mode = "cem"
 
+    def __init__(self, world_model: PlanningModel, cost: PlanningCost, cem: CEMConfig, param: Parameterization,
+                 prior: PlanPrior):
+        check_model_latents(world_model)
+        self.world_model, self.cost, self.cem, self.param, self.prior = world_model, cost, cem, param, prior
+        self.identity, self.device = world_model.identity, world_model.device
+        self.context_size = world_model.context_size
 
-def rank_proposals(
-    predict: Predictor,
-    cost: PlanningCost,
-    x_cond: torch.Tensor,
-    goal: torch.Tensor,
-    actions: torch.Tensor,
-    repeats: int,
-    generator: torch.Generator,
-    max_batch: int | None = None,
-) -> RankedProposals:
-    """Score M given action sequences per sample, actions (S, M, N, 3), against goal (S, ...)."""
-    c = score_candidates(predict, cost, x_cond, goal, actions, repeats, generator, max_batch)
-    s, m, n = actions.shape[:3]
-    return RankedProposals(cost=c, chosen=torch.argmin(c, dim=1), rollout_frames=s * m * n * repeats)
+    def settings(self) -> dict:
+        return {"param": self.param.name, "cost": self.cost.name, "cem": asdict(self.cem), "prior": asdict(self.prior)}
+
+    def check_frames(self, width: int, height: int, source: str) -> None:
+        check_model_frames(self.world_model, width, height, source)
+
+    @torch.no_grad()
+    def plan(self, inp: PlanningInput) -> list[Plan]:
+        n = self.param.horizon
+        if inp.horizon % n:
+            raise ValueError(f"CEM plans decisions of {n} steps; a horizon of {inp.horizon} is not a whole number")
+        m, wm = inp.horizon // n, self.world_model
+        # goals before the context: the closed loop seeds its encodings in the order they are asked for
+        goals = torch.stack([goal_representation(self.cost, wm, o, m) for o in inp.observations])
+        x_cond = torch.stack([o.latents(wm.tokenizer, wm.image_size, self.context_size, wm.device)
+                              for o in inp.observations])
+        if m == 1 and not inp.extras:
+            res = cem_plan(wm.predict, self.cost, self.param, x_cond, goals[:, 0], self.cem, inp.generator, self.prior)
+            return [Plan(res.positions[i].double().cpu().numpy(), res.yaw[i].double().cpu().numpy())
+                    for i in range(len(inp.observations))]
+        chained = plan_open_loop(wm.predict, self.cost, self.param, self.cem, x_cond, goals, self.prior, inp.generator)
+        return [Plan(chained.positions[i].double().cpu().numpy(), chained.yaw[i].double().cpu().numpy(),
+                     extras={"decision_cost": rounded(chained.decision_cost[i].cpu()),
+                             "final_cost": rounded(chained.final_cost[i].cpu())})
+                for i in range(len(inp.observations))]

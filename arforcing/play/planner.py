@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from arforcing.evaluation.closed_loop import DECISION_STEPS
-from arforcing.evaluation.planning_data import PlanningModel
+from arforcing.planning.planner import PlanningModel
 from arforcing.planning.cem import CEMConfig, cem_plan
 from arforcing.planning.costs import PlanningCost
 from arforcing.planning.parameterization import get_parameterization, plan_prior

@@ -70,7 +70,7 @@ def build_planner(wm, predictor, dataset: str, spec, settings: PlaySettings, dev
     import torch
 
     from arforcing.context import ContextUpdate
-    from arforcing.evaluation.planning_data import PlanningModel
+    from arforcing.planning.planner import PlanningModel
     from arforcing.evaluation.world_model import clip_applies
     from arforcing.planning.costs import CostUnavailableError, build_cost
     from arforcing.planning.cem import rollout_predictor

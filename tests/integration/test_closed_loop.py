@@ -8,20 +8,25 @@ import pytest
 import torch
 
 from arforcing.evaluation import closed_loop as cl
-from arforcing.planning.cem import CEMConfig
-from arforcing.planning.parameterization import PlanPrior, plan_prior
+from arforcing.evaluation.planning import cem_planner
+from arforcing.planning.cem import CEMConfig, CEMPlanner
+from arforcing.planning.parameterization import PlanPrior, get_parameterization, plan_prior
 from test_planning import make_toy_dataset, tiny_planning_model
 
 DATASET = "world_office"
 
 
-CFG = cl.ClosedLoopConfig(goals_s=(2, 4), episodes=2, execute=8, budget_factor=1.5, cost="latent",
-                          cem=CEMConfig(6, 2, 1, 1), seed=1)
+CFG = cl.ClosedLoopConfig(goals_s=(2, 4), episodes=2, execute=8, budget_factor=1.5, seed=1)
+
+
+def small_cem(model, root, dataset=DATASET):
+    """CEM with 6 candidates, 2 elites, 1 repeat under the weight-free latent cost."""
+    return cem_planner(model, dataset, root=root, cost="latent", cem=CEMConfig(6, 2, 1, 1))
 
 
 def test_closed_loop_end_to_end_and_resume(smoke_world, tmp_path):
     calls = []
-    model = tiny_planning_model(calls=calls)
+    model = small_cem(tiny_planning_model(calls=calls), smoke_world)
     out = cl.evaluate_closed_loop(model, smoke_world, DATASET, tmp_path, CFG, progress=False)
     doc = json.loads((tmp_path / f"closed_loop_{DATASET}.json").read_text())
     assert doc["schema"] == "arforcing.eval.closed_loop/1" and doc == json.loads(json.dumps(out))
@@ -58,9 +63,11 @@ def test_executed_motion_follows_the_plan(smoke_world):
     ep = cl.Episode(0, name, 3, 16)
     prior = plan_prior("unknown")
     prior = PlanPrior(prior.mean, (0.0, 0.0, 0.0))
-    cfg = cl.ClosedLoopConfig(goals_s=(4,), execute=4, budget_factor=0.5, cost="latent", cem=CEMConfig(3, 2, 1, 1))
-    rec = cl.run_episode(world_for(name), tiny_planning_model(), LatentMSECost(), cfg, prior, ep, trajs[name],
-                         torch.Generator().manual_seed(0))
+    cfg = cl.ClosedLoopConfig(goals_s=(4,), execute=4, budget_factor=0.5)
+    world = world_for(name)
+    planner = CEMPlanner(tiny_planning_model(), LatentMSECost(), CEMConfig(3, 2, 1, 1),
+                         get_parameterization("nwm", cl.DECISION_STEPS, world.spec), prior)
+    rec = cl.run_episode(world, planner, cfg, ep, trajs[name], torch.Generator().manual_seed(0))
     driven = np.column_stack([rec["positions"], rec["yaw"]])
     assert rec["steps"] == 8 and rec["decisions"] == 2
     steps = np.linalg.norm(np.diff(driven[:, :2], axis=0), axis=1)
@@ -88,12 +95,13 @@ def test_episode_selection_is_reproducible(smoke_world):
 def test_closed_loop_bad_input(smoke_world, tmp_path):
     make_toy_dataset(tmp_path)  # a dataset in the format, but not made by the world generator
     with pytest.raises(FileNotFoundError, match="world generate"):
-        cl.evaluate_closed_loop(tiny_planning_model(), tmp_path, "toy", tmp_path / "o", CFG, progress=False)
+        cl.evaluate_closed_loop(small_cem(tiny_planning_model(), tmp_path, "toy"), tmp_path, "toy", tmp_path / "o",
+                                CFG, progress=False)
     with pytest.raises(ValueError, match="execute must be in 1..8"):
         cl.ClosedLoopConfig(execute=9)
     with pytest.raises(ValueError, match="smaller than the checkpoint's 64x64"):
-        cl.evaluate_closed_loop(tiny_planning_model(image_size=64), smoke_world, DATASET, tmp_path / "o", CFG,
-                                progress=False)
+        cl.evaluate_closed_loop(small_cem(tiny_planning_model(image_size=64), smoke_world), smoke_world, DATASET,
+                                tmp_path / "o", CFG, progress=False)
 
 
 def test_cli_eval_closed_loop(smoke_world, tmp_path, capsys):

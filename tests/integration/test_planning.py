@@ -234,7 +234,11 @@ import numpy as np  # noqa: E402
 
 from arforcing.data.format import write_eval_index, write_split, write_trajectory  # noqa: E402
 from arforcing.data.registry import DatasetSpec, register_dataset  # noqa: E402
+from arforcing.data.format import DatasetPaths  # noqa: E402
+from arforcing.data.registry import get_dataset  # noqa: E402
 from arforcing.evaluation import planning as ep  # noqa: E402
+from arforcing.planning.parameterization import load_proposals  # noqa: E402
+from arforcing.planning.proposals import FileProposals, RankedProposals  # noqa: E402
 
 
 def make_toy_dataset(root, n_traj=2, length=40, size=16, dataset="toy"):
@@ -278,13 +282,18 @@ def tiny_planning_model(context_size=4, image_size=16, latent=8, steps=2, calls=
                             (3, latent, latent), torch.device("cpu"), {"name": "tiny-test-cdit"})
 
 
-SMALL = ep.PlanEvalConfig(horizons_s=(2, 4), param="nwm", cost="latent", cem=CEMConfig(6, 2, 2, 1), seed=3)
+SMALL = ep.PlanEvalConfig(horizons_s=(2, 4), seed=3)
+
+
+def small_cem(model, root, param="nwm", cost="latent", dataset="toy"):
+    """CEM with 6 candidates, 2 elites, 2 repeats under the weight-free latent cost."""
+    return ep.cem_planner(model, dataset, root=root, param=param, cost=cost, cem=CEMConfig(6, 2, 2, 1))
 
 
 def test_eval_plan_end_to_end_and_resume(tmp_path):
     make_toy_dataset(tmp_path)
     calls = []
-    model = tiny_planning_model(calls=calls)
+    model = small_cem(tiny_planning_model(calls=calls), tmp_path)
     out = ep.evaluate_plan(model, tmp_path, "toy", tmp_path / "out", SMALL, limit=3, progress=False)
     doc = json.loads((tmp_path / "out" / "plan_toy.json").read_text())
     assert doc["schema"] == "arforcing.eval.plan/1" and doc == json.loads(json.dumps(out))
@@ -311,8 +320,8 @@ def test_eval_plan_end_to_end_and_resume(tmp_path):
 
 def test_eval_plan_is_deterministic_and_resume_matches_fresh(tmp_path):
     make_toy_dataset(tmp_path)
-    model = tiny_planning_model()
-    cfg = ep.PlanEvalConfig(**{**SMALL.__dict__, "horizons_s": (2,), "param": "per_step"})
+    model = small_cem(tiny_planning_model(), tmp_path, param="per_step")
+    cfg = ep.PlanEvalConfig(**{**SMALL.__dict__, "horizons_s": (2,)})
     full = ep.evaluate_plan(model, tmp_path, "toy", tmp_path / "a", cfg, limit=2, progress=False)
     # simulate an interrupted run: only the first sample finished
     first = ep.evaluate_plan(model, tmp_path, "toy", tmp_path / "b", cfg, limit=1, progress=False)
@@ -326,7 +335,7 @@ def test_eval_plan_is_deterministic_and_resume_matches_fresh(tmp_path):
 
 def test_eval_plan_bad_input(tmp_path):
     names = make_toy_dataset(tmp_path)
-    model = tiny_planning_model()
+    model = small_cem(tiny_planning_model(), tmp_path)
     index = tmp_path / "data_splits" / "toy" / "test" / "navigation_eval.pkl"
     write_eval_index(index, [(names[0], 10, 8, 8), (names[1], 35, 8, 8)])  # 35 + 8 > 39
     with pytest.raises(ValueError, match=r"entry 1 \('traj_1', curr_time 35.*frames 0..39"):
@@ -336,15 +345,14 @@ def test_eval_plan_bad_input(tmp_path):
         ep.evaluate_plan(model, tmp_path, "toy", tmp_path / "out", SMALL, progress=False)
     index.unlink()
     with pytest.raises(ValueError, match="smaller than the checkpoint's 32x32"):
-        ep.evaluate_plan(tiny_planning_model(image_size=32, latent=8), tmp_path, "toy", tmp_path / "o", SMALL,
-                         progress=False)
+        ep.evaluate_plan(small_cem(tiny_planning_model(image_size=32, latent=8), tmp_path), tmp_path, "toy",
+                         tmp_path / "o", SMALL, progress=False)
     with pytest.raises(ValueError, match="do not match the checkpoint"):
         bad = tiny_planning_model()
         bad.latent_shape = (4, 8, 8)
-        ep.evaluate_plan(bad, tmp_path, "toy", tmp_path / "o", SMALL, progress=False)
+        ep.evaluate_plan(small_cem(bad, tmp_path), tmp_path, "toy", tmp_path / "o", SMALL, progress=False)
     with pytest.raises(ValueError, match="multiple of the 8-frame"):
-        ep.evaluate_plan(model, tmp_path, "toy", tmp_path / "o", ep.PlanEvalConfig(horizons_s=(3,), cost="latent"),
-                         progress=False)
+        ep.evaluate_plan(model, tmp_path, "toy", tmp_path / "o", ep.PlanEvalConfig(horizons_s=(3,)), progress=False)
     write_split(tmp_path / "data_splits" / "toy" / "test" / "traj_names.txt", [])
     with pytest.raises(ValueError, match="split .* is empty"):
         ep.evaluate_plan(model, tmp_path, "toy", tmp_path / "o", SMALL, progress=False)
@@ -353,9 +361,8 @@ def test_eval_plan_bad_input(tmp_path):
 def test_eval_plan_lpips_unavailable_says_so(tmp_path, monkeypatch):
     make_toy_dataset(tmp_path)
     monkeypatch.setenv("TORCH_HOME", str(tmp_path / "no_weights"))
-    cfg = ep.PlanEvalConfig(horizons_s=(2,), cost="lpips")
     with pytest.raises(ValueError, match="--cost latent"):
-        ep.evaluate_plan(tiny_planning_model(), tmp_path, "toy", tmp_path / "o", cfg, progress=False)
+        small_cem(tiny_planning_model(), tmp_path, cost="lpips")
 
 
 def test_proposals_are_ranked_and_scored(tmp_path):
@@ -368,22 +375,32 @@ def test_proposals_are_ranked_and_scored(tmp_path):
                        {"traj": names[1], "curr": 12, "positions": [fwd.tolist(), left.tolist()]}]}
     path = tmp_path / "props.json"
     path.write_text(json.dumps(doc))
-    out = ep.evaluate_plan(model, tmp_path, "toy", tmp_path / "out", SMALL, proposals=path, progress=False)
+
+    def ranked(file):
+        props = load_proposals(file, "toy")
+        ranker = RankedProposals(FileProposals(props, str(file)), model, ep.model_cost(model, "latent"), 2,
+                                 repeats=2, spec=get_dataset("toy", root=tmp_path))
+        return ranker, ep.proposal_samples(DatasetPaths(tmp_path, "toy"), props, file, model.context_size)
+
+    ranker, samples = ranked(path)
+    out = ep.evaluate_plan(ranker, tmp_path, "toy", tmp_path / "out", SMALL, samples=samples, progress=False)
     assert out["mode"] == "proposals" and list(out["horizons"]) == ["2"]
     for rec in out["samples"]:
-        assert rec["chosen"] == int(np.argmin(rec["cost"]))
+        assert rec["chosen"] == int(np.argmin(rec["cost"])) == rec["ranking"][0]
+        assert rec["plan"]["positions"] == rec["proposals"]["positions"][rec["chosen"]]
         assert rec["metrics_oracle"]["ate"] <= min(rec["metrics"]["ate"], rec["metrics_first"]["ate"])
     assert set(out["horizons"]["2"]) >= {"metrics", "metrics_first", "metrics_oracle"}
     # the same file as NPZ gives the same scores
     npz = tmp_path / "props.npz"
     np.savez(npz, traj=np.array(names[:2]), curr=np.array([5, 12]),
              positions=np.array([[left, fwd], [fwd, left]]))
-    out2 = ep.evaluate_plan(model, tmp_path, "toy", tmp_path / "out2", SMALL, proposals=npz, progress=False)
+    ranker, samples = ranked(npz)
+    out2 = ep.evaluate_plan(ranker, tmp_path, "toy", tmp_path / "out2", SMALL, samples=samples, progress=False)
     assert [r["cost"] for r in out2["samples"]] == [r["cost"] for r in out["samples"]]
     bad = dict(doc, samples=[{"traj": names[0], "curr": 35, "positions": [fwd.tolist()]}])
     path.write_text(json.dumps(bad))
     with pytest.raises(ValueError, match="sample 0"):
-        ep.evaluate_plan(model, tmp_path, "toy", tmp_path / "out3", SMALL, proposals=path, progress=False)
+        ranked(path)
 
 
 def test_proposal_actions_round_trip_with_per_step_poses():

@@ -9,10 +9,11 @@ import pytest
 import torch
 
 from arforcing.data.registry import get_dataset
-from arforcing.demo.policies import evaluate_world_policies
+from arforcing.demo.policies import evaluate_world_policies, policy_alone, policy_proposals
 from arforcing.evaluation import policy_planning as pp
-from arforcing.evaluation.planning_data import PlanningModel
+from arforcing.planning.costs import LatentMSECost
 from arforcing.planning.parameterization import proposal_actions
+from arforcing.planning.planner import PlanningModel
 from arforcing.policies import build_policy, get_policy_config
 from arforcing.policies.checkpoint import save_policy
 
@@ -57,8 +58,8 @@ def _forward_sum_model():
 
 def test_ranking_picks_the_lowest_cost_proposal(smoke_world, policies, tmp_path):
     planner = pp.PolicyPlanner(policies["nomad"])
-    results = pp.evaluate_policy_plan(planner, smoke_world, DATASET, tmp_path, world_model=_forward_sum_model(),
-                                      samples=(3, 6), cost="latent", repeats=1, limit=3, progress=False)
+    results = policy_proposals(planner, _forward_sum_model(), LatentMSECost(), (3, 6), smoke_world, DATASET, tmp_path,
+                               repeats=1, limit=3, progress=False)
     assert set(results) == {f"plan_{DATASET}_x3.json", f"plan_{DATASET}_x6.json"}
     spec = get_dataset(DATASET, root=smoke_world)
     for n in (3, 6):
@@ -85,19 +86,18 @@ def test_ranking_picks_the_lowest_cost_proposal(smoke_world, policies, tmp_path)
 def test_policy_alone_plans_the_2s_horizon(smoke_world, policies, tmp_path):
     for kind in ("gnm", "nomad"):
         planner = pp.PolicyPlanner(policies[kind])
-        (name,) = pp.evaluate_policy_plan(planner, smoke_world, DATASET, tmp_path / kind, limit=2, progress=False)
+        (name,) = policy_alone(planner, smoke_world, DATASET, tmp_path / kind, limit=2, progress=False)
         doc = json.loads((tmp_path / kind / name).read_text())
         h = doc["horizons"]["2"]
         assert doc["mode"] == "policy" and h["frames"] == 8 and h["n"] == 2
         assert set(h["metrics"]) == {"ate", "rpe", "pos_err", "yaw_err"}
         assert all(len(r["plan"]["positions"]) == 8 for r in doc["samples"])
-        again = pp.evaluate_policy_plan(planner, smoke_world, DATASET, tmp_path / kind, limit=2, progress=False)
+        again = policy_alone(planner, smoke_world, DATASET, tmp_path / kind, limit=2, progress=False)
         assert again[name]["samples"] == doc["samples"]  # resumed from the finished shards
     short = get_policy_config("gnm-tiny")  # 4 steps
     save_policy(tmp_path / "short", build_policy(short), short)
     with pytest.raises(ValueError, match="len_traj_pred = 8"):
-        pp.evaluate_policy_plan(pp.PolicyPlanner(tmp_path / "short"), smoke_world, DATASET, tmp_path / "s",
-                                progress=False)
+        policy_alone(pp.PolicyPlanner(tmp_path / "short"), smoke_world, DATASET, tmp_path / "s", progress=False)
 
 
 def test_cli_eval_plan_policy_and_propose(smoke_world, policies, tmp_path, capsys):
@@ -121,11 +121,11 @@ def test_cli_eval_plan_policy_and_propose(smoke_world, policies, tmp_path, capsy
 
 
 def test_policy_drives_closed_loop(smoke_world, policies, tmp_path):
-    from arforcing.evaluation.closed_loop import ClosedLoopConfig
+    from arforcing.evaluation.closed_loop import ClosedLoopConfig, evaluate_closed_loop
 
     cfg = ClosedLoopConfig(goals_s=(2,), episodes=2, execute=4, budget_factor=1.0, seed=0)
     planner = pp.PolicyPlanner(policies["gnm"])
-    doc = pp.evaluate_policy_closed_loop(planner, smoke_world, DATASET, tmp_path, cfg, progress=False)
+    doc = evaluate_closed_loop(planner, smoke_world, DATASET, tmp_path, cfg, progress=False)
     assert doc["model"]["kind"] == "gnm" and doc["cost"] is None and doc["horizons"]["2"]["n"] == 2
     for ep in doc["episodes"]:
         assert 1 <= ep["steps"] <= 8 and len(ep["positions"]) == ep["steps"] + 1
