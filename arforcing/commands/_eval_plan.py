@@ -173,9 +173,9 @@ def setup_from_args(args: argparse.Namespace) -> tuple[CEMConfig, PlanPrior | No
         base = plan_prior(args.dataset)
         prior = PlanPrior(tuple(args.prior_mean or base.mean), tuple(args.prior_std or base.std), source="command line")
     steps = int(args.steps) if str(args.steps).isdigit() else args.steps
-    from arforcing.models.hub import model_dir
+    from arforcing.utils.artifacts import locate
 
-    args.checkpoint = str(model_dir(args.checkpoint))  # a hub id `user/repo`: its cached snapshot
+    args.checkpoint = str(locate(args.checkpoint))  # a hub id `user/repo`: its cached snapshot
     from arforcing.training.memory import check_sampling_memory
 
     rows = max(1, getattr(args, "batch_size", 1) or 1) * cem.candidates * cem.repeats

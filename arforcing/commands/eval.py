@@ -142,9 +142,9 @@ def run_visual(args: argparse.Namespace) -> int:
         mean_frame_from=tuple(d.strip() for d in args.mean_frame_from.split(",") if d.strip()),
         world_metrics=args.world_metrics, action_response=not args.no_action_response,
         weights=MetricWeights(args.alexnet_weights, args.inception_weights, args.dreamsim_cache))
-    from arforcing.models.hub import model_dir
+    from arforcing.utils.artifacts import locate
 
-    args.checkpoint = str(model_dir(args.checkpoint))  # a hub id `user/repo`: its cached snapshot
+    args.checkpoint = str(locate(args.checkpoint))  # a hub id `user/repo`: its cached snapshot
     from arforcing.training.memory import check_sampling_memory
 
     predicted = int(max(args.horizons) * (args.fps or 4)) if args.mode == "rollout" else 1

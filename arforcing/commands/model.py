@@ -66,18 +66,17 @@ def _human(n_bytes: int) -> str:
 def _describe(path: Path, trust_pickle: bool) -> dict:
     from arforcing.models import size_name
     from arforcing.models.checkpoint import (
-        CONFIG_FILE, count_safetensors_params, infer_config, nwm_weights, read_model_config,
-        read_torch_checkpoint,
+        CONFIG_FILE, count_safetensors_params, infer_config, nwm_weights, read_torch_checkpoint,
     )
 
     if path.is_dir() or path.name in (CONFIG_FILE, "model.safetensors", "ema.safetensors"):
-        from arforcing.assemble import open_weights
-        from arforcing.models.checkpoint import check_weights_header
+        from arforcing.models.checkpoint import cdit_config, check_weights_header
+        from arforcing.utils.artifacts import resolve
         from arforcing.utils.digest import verify_weights
 
         # a model directory, or a training run (its latest checkpoint), as `eval --checkpoint` takes
-        directory = open_weights(path if path.is_dir() else path.parent).directory
-        config, raw = read_model_config(directory)
+        artifact = resolve(path, "cdit")
+        directory, config, raw = artifact.directory, cdit_config(artifact), artifact.meta
         files = {p.name: p.stat().st_size for p in sorted(directory.iterdir()) if p.is_file()}
         weights = [directory / "model.safetensors"] + ([directory / raw["ema_file"]] if raw.get("ema_file") else [])
         digests = {}

@@ -20,7 +20,7 @@ import torch
 from arforcing.config import Config, load_config
 from arforcing.context import ContextUpdate
 from arforcing.training.objectives import objective_class  # also registers the schedules a run's config names
-from arforcing.utils.digest import sha256_file
+from arforcing.utils.artifacts import Artifact, resolve
 
 
 @dataclass
@@ -57,10 +57,10 @@ def sampler_timesteps(diffusion, steps: int | str | None) -> list[int]:
     return chain_timesteps(len(diffusion.original_betas), steps)
 
 
-def _model_dir_config(directory: Path, overrides: dict) -> Config:
-    from arforcing.models.checkpoint import read_model_config
+def _model_dir_config(artifact: Artifact, overrides: dict) -> Config:
+    from arforcing.models.checkpoint import cdit_config
 
-    cdit, raw = read_model_config(directory)
+    cdit, directory = cdit_config(artifact), artifact.directory
     for candidate in (directory / "config.yaml", directory.parent / "config.yaml"):
         if candidate.is_file():
             cfg = load_config(candidate)
@@ -82,48 +82,46 @@ def _model_dir_config(directory: Path, overrides: dict) -> Config:
     return cfg
 
 
+def _run_config(artifact: Artifact, overrides: dict) -> Config:
+    cfg = load_config(artifact.directory / "config.yaml")
+    for key, value in overrides.items():
+        if getattr(cfg.data, key) != value:
+            raise ValueError(f"{artifact.directory}: trained with data.{key} = {getattr(cfg.data, key)!r}; "
+                             f"--{key.replace('_', '-')} {value!r} contradicts it")
+    return cfg
+
+
 def load_world_model(path: str | Path, *, which: str = "ema", device: str | torch.device = "cpu",
                      tokenizer: str | None = None, tokenizer_path: str | None = None,
                      image_size: int | None = None) -> WorldModel:
     """Load everything needed to sample from a checkpoint (see module docstring)."""
     import sys
 
-    from arforcing.assemble import (
-        build_diffusion, build_model, build_tokenizer, check_latent_shape, load_weights_into, open_weights,
-    )
+    from arforcing.assemble import build_diffusion, build_tokenizer, check_latent_shape
+    from arforcing.models.checkpoint import cdit_config, load_weights
+    from arforcing.models.registry import model_config
 
     overrides = {k: v for k, v in (("tokenizer", tokenizer), ("tokenizer_path", tokenizer_path),
                                    ("image_size", image_size)) if v is not None}
     if which not in ("ema", "model"):
         raise ValueError(f"which must be 'ema' or 'model', got {which!r}")
-    source = open_weights(path)
-    if source.kind == "model-dir":
-        cfg = _model_dir_config(source.directory, overrides)
-        if which == "ema" and source.ema is None:
-            print(f"note: {source.directory} has no EMA weights; evaluating its model weights", file=sys.stderr)
-            which = "model"
-    else:
-        cfg = load_config(source.directory / "config.yaml")
-        for key, value in overrides.items():
-            if getattr(cfg.data, key) != value:
-                raise ValueError(f"{source.directory}: trained with data.{key} = {getattr(cfg.data, key)!r}; "
-                                 f"--{key.replace('_', '-')} {value!r} contradicts it")
-    weights = source.weights(which)
-    if source.kind == "model-dir":  # its config.json names the exact architecture
-        from arforcing.models.checkpoint import load_model
-
-        model, _ = load_model(source.directory, which=which, device=device)  # digest verified there
-        sha = sha256_file(weights)
-    else:
-        model = build_model(cfg)
-        sha = load_weights_into(model, weights)
-    model = model.to(device).eval()
+    artifact = resolve(path, ("cdit", "checkpoint"))
+    in_run = artifact.state is not None
+    cfg = _run_config(artifact, overrides) if in_run else _model_dir_config(artifact, overrides)
+    if not in_run and which == "ema" and "ema" not in artifact.files:
+        print(f"note: {artifact.directory} has no EMA weights; evaluating its model weights", file=sys.stderr)
+        which = "model"
+    # a run's weights must be those of the architecture its config.yaml trained (the config evaluated with)
+    cdit = model_config(cfg.model.name, **cfg.model.options()) if in_run else cdit_config(artifact)
+    weights = artifact.weights(which)
+    model, sha = load_weights(cdit, weights, device)
     tok = build_tokenizer(cfg)
     if hasattr(tok, "to"):
         tok = tok.to(device)
     # the model must be able to consume this tokenizer's latents at the configured image size
     check_latent_shape(cfg, tok.latent_shape(cfg.data.image_size), f"tokenizer {tok.identity()} at {cfg.data.image_size} px")
-    return WorldModel(model, build_diffusion(cfg), tok, cfg, weights, sha, source.kind)
+    source = "training-checkpoint" if in_run else "model-dir"
+    return WorldModel(model.eval(), build_diffusion(cfg), tok, cfg, weights, sha, source)
 
 
 def clip_applies(tokenizer, requested: bool) -> bool:

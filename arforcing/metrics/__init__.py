@@ -12,7 +12,6 @@ the weights of the learned metrics it can find offline, and records for every me
 
 from __future__ import annotations
 
-import hashlib
 import os
 import sys
 from dataclasses import dataclass
@@ -32,6 +31,7 @@ from arforcing.metrics.perceptual import (
     resolve_weights_file,
 )
 from arforcing.metrics.pixel import dequantize, psnr, quantize, ssim
+from arforcing.utils.digest import sha256_file
 
 
 @dataclass(frozen=True)
@@ -98,14 +98,6 @@ class MetricWeights:
         return Path(self.dreamsim_cache or default).expanduser()
 
 
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 class MetricSuite:
     """The requested metrics, with those that cannot run here recorded in `.skipped`.
 
@@ -165,14 +157,14 @@ class MetricSuite:
     def _load_lpips(self) -> str:
         path = resolve_weights_file(self.weights.alexnet, ALEXNET_FILE, "LPIPS AlexNet", "--alexnet-weights")
         self._lpips = LPIPSMetric.from_alexnet_file(path, self.device)
-        return f"lpips v0.1 alex, trunk {path} (sha256 {_sha256(path)[:16]})"
+        return f"lpips v0.1 alex, trunk {path} (sha256 {sha256_file(path)[:16]})"
 
     def _load_inception(self) -> str:
         from arforcing.metrics.fid import InceptionFeatures
 
         path = resolve_weights_file(self.weights.inception, INCEPTION_FILE, "FID InceptionV3", "--inception-weights")
         self._fid = InceptionFeatures(path).to(self.device)
-        return f"torch-fidelity InceptionV3 {path} (sha256 {_sha256(path)[:16]})"
+        return f"torch-fidelity InceptionV3 {path} (sha256 {sha256_file(path)[:16]})"
 
     def _load_dreamsim(self) -> str:
         # DreamSimMetric.from_cache restores the torch hub dir dreamsim moves, so order is free.

@@ -50,9 +50,10 @@ from arforcing.metrics.inverse_dynamics import (
     train_idm,
 )
 from arforcing.metrics.pixel import dequantize, quantize
+from arforcing.utils import artifacts
+from arforcing.utils.digest import sha256_file, verify_weights
 from arforcing.utils.io import atomic_path, atomic_write_json
 
-FORMAT = "arforcing.world-metrics/1"
 WEIGHTS_FILE, META_FILE = "world_metrics.safetensors", "world_metrics.json"
 ACTION_ERROR, ACTION_FLOOR = "idm_action_error", "idm_action_floor"
 # the same on (true frame s-1, generated frame s): does one generated step show the commanded motion from
@@ -290,7 +291,7 @@ def train_world_metrics(data_root, datasets: Sequence[str], out_dir, seed: int =
     stats = {"action_mean": torch.tensor(record["action_mean"], dtype=torch.float64),
              "action_std": torch.tensor(record["action_std"], dtype=torch.float64),
              "feature_mean": feats.mean(dim=0), "feature_std": _feature_scale(feats)}
-    meta = {"format": FORMAT, **wanted, "seed": seed, "training": {k: record[k] for k in ("n_pairs", "n_frames",
+    meta = {**artifacts.manifest("world-metrics"), **wanted, "seed": seed, "training": {k: record[k] for k in ("n_pairs", "n_frames",
             "final_train_l1")}, "action_units": "metres, metres, radians (pose of frame k in frame k-1)",
             "cpu_seconds": round(time.process_time() - started, 1), "torch_threads": torch.get_num_threads()}
     wm = WorldMetrics(net, stats, meta, out)
@@ -310,29 +311,19 @@ def save_world_metrics(wm: WorldMetrics, out_dir) -> None:
     (out / META_FILE).unlink(missing_ok=True)
     with atomic_path(out / WEIGHTS_FILE) as tmp:
         save_file(tensors, str(tmp))
-    wm.meta["weights_sha256"] = hashlib.sha256((out / WEIGHTS_FILE).read_bytes()).hexdigest()
+    wm.meta["weights_sha256"] = sha256_file(out / WEIGHTS_FILE)
     atomic_write_json(out / META_FILE, wm.meta)
 
 
 def load_world_metrics(path, expected_digest: str | None = None) -> WorldMetrics:
     """Load metric models from `path`; `expected_digest` (a `world_digest`) refuses another world's."""
-    path = Path(path)
-    meta_file, weights_file = path / META_FILE, path / WEIGHTS_FILE
-    if not meta_file.is_file() or not weights_file.is_file():
-        raise FileNotFoundError(f"{path}: no world metrics ({META_FILE} and {WEIGHTS_FILE}); "
-                                "train them with `arforcing metrics train --data ROOT --datasets A,B --out DIR`")
-    try:
-        meta = json.loads(meta_file.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{meta_file}: not valid JSON ({err})") from err
-    if meta.get("format") != FORMAT:
-        raise ValueError(f"{meta_file}: format {meta.get('format')!r}, expected {FORMAT!r}")
+    artifact = artifacts.resolve(path, "world-metrics")  # a path without world_metrics.json says how to train them
+    path, meta, meta_file, weights_file = Path(path), artifact.meta, artifact.manifest, artifact.weights("model")
     if expected_digest is not None and meta.get("world_digest") != expected_digest:
         raise WorldMismatchError(f"{path}: these world metrics were trained on world digest "
                                  f"{meta.get('world_digest')} (datasets {meta.get('datasets')}), not on the expected "
                                  f"world {expected_digest}; train metric models for that world")
     from arforcing.models.checkpoint import read_safetensors
-    from arforcing.utils.digest import verify_weights
 
     if not isinstance(meta.get("weights_sha256"), str):
         raise ValueError(f"{meta_file}: no weights_sha256 record of {WEIGHTS_FILE} (a half-written model?); "

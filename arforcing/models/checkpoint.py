@@ -1,7 +1,7 @@
 """CDiT weights on disk: import NWM `.pth.tar` checkpoints; save/load our safetensors format.
 
-Our format is a directory:
-    config.json          {"format": "arforcing-cdit", "version": 1, "model": <registry name or null>,
+Our format is a directory (`utils.artifacts` kind `cdit`; 0.1 wrote "arforcing-cdit", version 1):
+    config.json          {"format": "arforcing.cdit/1", "model": <registry name or null>,
                           "kwargs": <CDiT constructor kwargs>, "ema_file": <file with EMA weights or null>,
                           "metadata": {...}, "files": {<weights file>: {"sha256", "bytes"}}}
     model.safetensors    the model weights
@@ -33,17 +33,12 @@ from safetensors.torch import load_file
 
 from arforcing.models.cdit import CDiT, CDiTConfig
 from arforcing.models.registry import CDIT_SIZES, size_name
+from arforcing.utils.artifacts import EMA_FILE, MODEL_FILE, Artifact, CheckpointError, format_string, manifest, resolve
 from arforcing.utils.digest import file_record, verify_weights
 from arforcing.utils.io import atomic_save_safetensors, atomic_write_json
 
-FORMAT = "arforcing-cdit"
-VERSION = 1
-CONFIG_FILE, MODEL_FILE, EMA_FILE = "config.json", "model.safetensors", "ema.safetensors"
+CONFIG_FILE = "config.json"
 _PREFIXES = ("module.", "_orig_mod.")
-
-
-class CheckpointError(ValueError):
-    """A checkpoint that cannot be read or used; the message names the file and the problem."""
 
 
 class CheckpointMismatchError(CheckpointError):
@@ -86,11 +81,11 @@ def check_state_dict(model: nn.Module, state_dict: Mapping[str, torch.Tensor], s
 
 
 def build_with_weights(config: CDiTConfig, state_dict: Mapping[str, torch.Tensor], source: str,
-                       device: str | torch.device = "cpu") -> CDiT:
-    """A CDiT holding exactly `state_dict` (checked first). Built on the meta device and the
-    tensors assigned, so no time is spent on a random initialisation that is overwritten."""
+                       device: str | torch.device = "cpu", model_class: type[CDiT] = CDiT) -> CDiT:
+    """A CDiT (`model_class`) holding exactly `state_dict` (checked first). Built on the meta device and
+    the tensors assigned, so no time is spent on a random initialisation that is overwritten."""
     with torch.device("meta"):
-        model = CDiT(**config.to_dict())
+        model = model_class(**config.to_dict())
     check_state_dict(model, state_dict, source)
     model.load_state_dict(state_dict, strict=True, assign=True)
     return model.to(device)
@@ -274,66 +269,43 @@ def save_model(path: str | Path, model: nn.Module | Mapping[str, torch.Tensor], 
             continue
         tensors = _tensors(weights)
         check_state_dict(template, tensors, f"save_model({path / file})")
-        atomic_save_safetensors(path / file, tensors, metadata={"format": FORMAT})
+        atomic_save_safetensors(path / file, tensors, metadata={"format": format_string("cdit")})
         files[file] = file_record(path / file)
     if ema is None and (path / EMA_FILE).exists():
         (path / EMA_FILE).unlink()  # a stale EMA from an earlier save must not be read back
     ema_file = EMA_FILE if ema is not None else (MODEL_FILE if ema_is_model else None)
-    atomic_write_json(path / CONFIG_FILE, {
-        "format": FORMAT, "version": VERSION, "model": size_name(config), "kwargs": config.to_dict(),
-        "ema_file": ema_file, "metadata": dict(metadata or {}), "files": files,
-    })
+    atomic_write_json(path / CONFIG_FILE, manifest(
+        "cdit", model=size_name(config), kwargs=config.to_dict(), ema_file=ema_file, metadata=dict(metadata or {}),
+        files=files))
     return path
 
 
-def _model_dir(path: str | Path) -> Path:
-    if not Path(path).exists():
-        from arforcing.models.hub import looks_like_repo_id, model_dir
-
-        if looks_like_repo_id(str(path)):  # `user/repo` on the hub: its cached snapshot
-            path = model_dir(str(path))
-    path = Path(path)
-    if path.is_file() and path.name in (CONFIG_FILE, MODEL_FILE, EMA_FILE):
-        path = path.parent
-    if not (path / CONFIG_FILE).is_file():
-        raise FileNotFoundError(f"{path}: not an arforcing model directory (no {CONFIG_FILE})")
-    return path
+def cdit_config(artifact: Artifact) -> CDiTConfig:
+    """The CDiT architecture a `cdit` artifact's config.json records."""
+    return CDiTConfig.from_dict(artifact.meta.get("kwargs"), source=f"{artifact.manifest} 'kwargs'")
 
 
 def read_model_config(path: str | Path) -> tuple[CDiTConfig, dict]:
-    """`(config, raw config.json dict)` of a model directory, validated."""
-    cfg_path = _model_dir(path) / CONFIG_FILE
-    try:
-        raw = json.loads(cfg_path.read_text())
-    except json.JSONDecodeError as err:
-        raise CheckpointError(f"{cfg_path}: not valid JSON ({err})") from err
-    if isinstance(raw, dict) and raw.get("format") == "arforcing-policy":
-        raise CheckpointError(f"{cfg_path}: this is a policy (GNM / NoMaD), not a world model: pass it with "
-                              "--policy (or --propose), not --checkpoint")
-    if not isinstance(raw, dict) or raw.get("format") != FORMAT:
-        raise CheckpointError(f"{cfg_path}: expected 'format': {FORMAT!r}")
-    if raw.get("version") != VERSION:
-        raise CheckpointError(f"{cfg_path}: unsupported version {raw.get('version')!r} (expected {VERSION})")
-    return CDiTConfig.from_dict(raw.get("kwargs"), source=f"{cfg_path} 'kwargs'"), raw
+    """`(config, raw config.json dict)` of a model directory, a run or a hub repository, validated."""
+    artifact = resolve(path, "cdit")
+    return cdit_config(artifact), artifact.meta
+
+
+def load_weights(config: CDiTConfig, file: Path, device: str | torch.device = "cpu",
+                 model_class: type[CDiT] = CDiT) -> tuple[CDiT, str]:
+    """A CDiT of `config` holding the weights of `file`, checked against its recorded digest first; and
+    the file's SHA-256. Every reader of a CDiT for inference goes through here."""
+    sha = verify_weights(file)
+    return build_with_weights(config, read_safetensors(file), str(file), device, model_class), sha
 
 
 def load_model(path: str | Path, which: str = "ema", device: str | torch.device = "cpu") -> tuple[CDiT, CDiTConfig]:
-    """Load `(model, config)` from a directory written by `save_model` (or a file in it), or from a
-    hub repository `user/repo` holding one (see `arforcing.models.hub`).
+    """Load `(model, config)` from a directory written by `save_model` (or a file in it), a training run,
+    or a hub repository `user/repo` holding one (`utils.artifacts.resolve`).
     `which="ema"` reads the EMA weights and fails if none were saved; `"model"` the raw ones."""
-    directory = _model_dir(path)
-    config, raw = read_model_config(directory)
-    if which == "ema":
-        if not raw.get("ema_file"):
-            raise CheckpointError(f"{directory}: saved without EMA weights; use which='model'")
-        file = directory / raw["ema_file"]
-    elif which == "model":
-        file = directory / MODEL_FILE
-    else:
-        raise ValueError(f"which must be 'ema' or 'model', got {which!r}")
-    if not file.is_file():
-        raise FileNotFoundError(f"{file}: weights file listed in {directory / CONFIG_FILE} is missing")
-    return build_with_weights(config, read_weights(file), str(file), device), config
+    artifact = resolve(path, "cdit")
+    config = cdit_config(artifact)
+    return load_weights(config, artifact.weights(which), device)[0], config
 
 
 def read_weights(file: str | Path) -> dict[str, torch.Tensor]:

@@ -1,9 +1,9 @@
 """Policy weights on disk: our model directories, and the published GNM / NoMaD checkpoints.
 
-Our format (a directory): `config.json` {"format": "arforcing-policy", "version": 1, "policy":
-{kind, fields...}, ...metadata} and `model.safetensors` (plus `ema.safetensors` in training
-checkpoints, which `load_policy` prefers). `load_policy` also accepts a training run directory
-(its latest checkpoint).
+Our format (a directory, `utils.artifacts` kind `policy`; 0.1 wrote "arforcing-policy", version 1):
+`config.json` {"format": "arforcing.policy/1", "policy": {kind, fields...}, ...metadata} and
+`model.safetensors` (plus `ema.safetensors` in training checkpoints, which `load_policy` prefers).
+`load_policy` also accepts a training run directory (its latest checkpoint).
 
 Published checkpoints are pickles and never run code here:
 - `nomad.pth` is a bare state dict: `torch.load(weights_only=True)`.
@@ -18,7 +18,6 @@ Published checkpoints are pickles and never run code here:
 
 from __future__ import annotations
 
-import json
 import pickle
 import warnings
 import zipfile
@@ -26,12 +25,12 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from arforcing.utils.digest import file_record, verify_weights
 
 from arforcing.policies.registry import PolicyConfig, build_policy, get_policy_config, policy_config_from_dict
+from arforcing.utils.artifacts import Artifact, CheckpointError, manifest, resolve
+from arforcing.utils.digest import file_record, verify_weights
 from arforcing.utils.io import atomic_save_safetensors, atomic_write_json
 
-FORMAT = "arforcing-policy"
 STUB_PREFIXES = ("vint_train.", "gnm_train.", "torch.nn.", "torchvision.", "torch.optim.")
 _TENSOR_GLOBALS = {
     ("torch._utils", "_rebuild_tensor_v2"),
@@ -52,10 +51,6 @@ _TENSOR_GLOBALS = {
 }
 
 
-class CheckpointError(ValueError):
-    """A policy checkpoint that cannot be read as the expected kind (names the file and the problem)."""
-
-
 # ------------------------------------------------------------------------------ our directories
 def save_policy(directory: str | Path, model: torch.nn.Module, config: PolicyConfig, *,
                 ema: dict[str, torch.Tensor] | None = None, metadata: dict | None = None) -> Path:
@@ -74,55 +69,33 @@ def save_policy(directory: str | Path, model: torch.nn.Module, config: PolicyCon
 
 
 def write_policy_config(directory: str | Path, config: PolicyConfig, metadata: dict | None = None) -> None:
-    atomic_write_json(Path(directory) / "config.json", {"format": FORMAT, "version": 1, "policy": config.to_dict(),
-                                                        **(metadata or {})})
+    atomic_write_json(Path(directory) / "config.json", manifest("policy", policy=config.to_dict(), **(metadata or {})))
 
 
-def read_policy_config(directory: str | Path) -> PolicyConfig:
-    path = Path(directory) / "config.json"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: not a policy directory (no config.json)")
-    try:
-        doc = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise CheckpointError(f"{path}: not valid JSON ({err}); the file is truncated or garbled") from err
-    if isinstance(doc, dict) and doc.get("format") == "arforcing-cdit":
-        raise CheckpointError(f"{path}: this is a world model (CDiT), not a policy: pass it with --checkpoint")
-    if not isinstance(doc, dict) or doc.get("format") != FORMAT or "policy" not in doc:
-        raise CheckpointError(f"{path}: expected {{'format': {FORMAT!r}, 'policy': {{...}}}}")
-    return policy_config_from_dict(doc["policy"], str(path))
-
-
-def resolve_policy_dir(path: str | Path) -> Path:
-    """A directory with a policy config.json: `path` itself, or a training run's latest checkpoint."""
-    from arforcing.assemble import resolve_checkpoint
-
-    p = Path(path)
-    if (p / "config.json").is_file():
-        return p
-    return resolve_checkpoint(p)
+def policy_config(artifact: Artifact) -> PolicyConfig:
+    """The policy a `policy` artifact's config.json records."""
+    if "policy" not in artifact.meta:
+        raise CheckpointError(f"{artifact.manifest}: no 'policy' section (the policy's kind and fields)")
+    return policy_config_from_dict(artifact.meta["policy"], str(artifact.manifest))
 
 
 def load_policy(path: str | Path, *, which: str = "ema", device: str | torch.device = "cpu"):
-    """(model in eval mode, config, directory) from a policy dir or a training run (EMA weights by default)."""
-    directory = resolve_policy_dir(path)
-    config = read_policy_config(directory)
-    file = directory / f"{which}.safetensors"
-    if which == "ema" and not file.is_file():
-        file = directory / "model.safetensors"
-    if not file.is_file():
-        raise FileNotFoundError(f"{file}: missing policy weights")
+    """(model in eval mode, config, directory) from a policy dir or a training run (EMA weights by default,
+    the model weights where there are none)."""
     from arforcing.models.checkpoint import read_safetensors
 
+    artifact = resolve(path, "policy")
+    config = policy_config(artifact)
+    file = artifact.weights("model" if which == "ema" and "ema" not in artifact.files else which)
     verify_weights(file, unrecorded=False)  # against state.json (a run) or config.json (an import)
     state = read_safetensors(file)
     model = build_policy(config)
     try:
         model.load_state_dict(state, strict=True)
     except RuntimeError as err:
-        raise CheckpointError(f"{file}: the weights do not fit the policy in {directory / 'config.json'}: "
+        raise CheckpointError(f"{file}: the weights do not fit the policy in {artifact.manifest}: "
                               f"{str(err).splitlines()[0]}") from err
-    return model.to(device).eval(), config, directory
+    return model.to(device).eval(), config, artifact.directory
 
 
 # ------------------------------------------------------------------------------ published pickles
@@ -256,14 +229,11 @@ def _weights_only_reason(err: Exception) -> str:
 
 def _load_state_dict_file(path: Path) -> Any:
     """`torch.load(weights_only=True)` of a published state dict, every failure one message naming the file."""
-    from arforcing.models.checkpoint import CheckpointError as ModelCheckpointError, _check_torch_container
+    from arforcing.models.checkpoint import _check_torch_container
 
     if not path.is_file():
         raise FileNotFoundError(f"{path}: checkpoint file does not exist")
-    try:
-        _check_torch_container(path)  # random bytes, text, a cut zip: said so by their first bytes
-    except ModelCheckpointError as err:
-        raise CheckpointError(str(err)) from None
+    _check_torch_container(path)  # random bytes, text, a cut zip: said so by their first bytes
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as err:

@@ -11,7 +11,6 @@ shift their mean, so the diffusion model sees latents of roughly unit variance.
 
 from __future__ import annotations
 
-import json
 import shutil
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -20,10 +19,11 @@ import torch
 
 from arforcing.tokenizers.base import TokenizerUnavailableError
 from arforcing.tokenizers.sd_vae import AutoencoderKLTokenizer
+from arforcing.utils.artifacts import manifest, read_manifest
+from arforcing.utils.digest import file_record, verify_weights
 from arforcing.utils.io import atomic_write_json
 
 METADATA_FILE = "tokenizer.json"
-FORMAT = "arforcing.learned-vae/1"
 
 
 @dataclass
@@ -99,8 +99,6 @@ class LearnedVAETokenizer(AutoencoderKLTokenizer):
 
         path = Path(path).expanduser()
         meta = read_metadata(path)
-        from arforcing.utils.digest import verify_weights
-
         for file in sorted(path.glob("*.safetensors")):
             verify_weights(file, unrecorded=False)  # against tokenizer.json's "files"
         vae = AutoencoderKL.from_pretrained(path, low_cpu_mem_usage=False)
@@ -130,13 +128,7 @@ def read_metadata(path: str | Path) -> dict:
         raise TokenizerUnavailableError(
             f"learned-vae: {meta_file} is missing; {path} was not written by `arforcing tokenizer train`"
         )
-    try:
-        meta = json.loads(meta_file.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise ValueError(f"learned-vae: {meta_file}: not valid JSON ({err}); the file is truncated or garbled") from err
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        got = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
-        raise ValueError(f"learned-vae: {meta_file} has format {got!r}, expected {FORMAT!r}")
+    meta = read_manifest(meta_file, "learned-vae")
     for key in ("scale_factor", "shift_factor", "image_size", "config"):
         if key not in meta:
             raise ValueError(f"learned-vae: {meta_file} lacks the key {key!r}")
@@ -165,10 +157,8 @@ def save_learned_vae(
             shutil.rmtree(leftover)
     vae.register_to_config(scaling_factor=float(scale_factor), shift_factor=float(shift_factor))
     vae.save_pretrained(partial, safe_serialization=True)
-    from arforcing.utils.digest import file_record
-
     meta = {
-        "format": FORMAT,
+        **manifest("learned-vae"),
         "scale_factor": float(scale_factor),
         "shift_factor": float(shift_factor),
         "image_size": int(image_size),

@@ -9,7 +9,7 @@ from __future__ import annotations
 from typing import Any
 
 import torch
-from arforcing.assemble import build_diffusion, build_model, open_weights
+from arforcing.assemble import build_diffusion, build_model
 from arforcing.config import Config
 
 
@@ -35,10 +35,11 @@ def load_init_state(cfg: Config, model: torch.nn.Module | None = None) -> dict[s
         return None
     if kind == "ours":
         from arforcing.models.checkpoint import read_weights
+        from arforcing.utils.artifacts import resolve
 
-        source = open_weights(path)  # digests verified, unreadable files named, by read_weights
-        state = {"model": read_weights(source.model)}
-        state["ema"] = read_weights(source.ema) if source.ema is not None else dict(state["model"])
+        source = resolve(path, ("cdit", "checkpoint"))  # digests verified, unreadable files named, by read_weights
+        state = {"model": read_weights(source.weights("model"))}
+        state["ema"] = read_weights(source.weights("ema")) if "ema" in source.files else dict(state["model"])
     elif kind == "nwm":
         from arforcing.models.checkpoint import load_nwm_checkpoint
 

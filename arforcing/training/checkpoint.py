@@ -12,8 +12,9 @@ Layout under `DIR/checkpoints/`:
         objective.safetensors objective-owned tensors (only when the objective has state)
         rng/rank_<r>.safetensors  every RNG state of rank r (its generators, torch CPU and CUDA)
         config.yaml           the resolved config of the run
-        state.json            step, epoch, position in the epoch, EMA update count, world size, the
-                              SHA-256 and size of every other file ("files"), written last
+        state.json            the manifest ("format": "arforcing.checkpoint/1"; `utils.artifacts`): step,
+                              epoch, position in the epoch, EMA update count, world size, the SHA-256
+                              and size of every other file ("files"), written last
     latest -> step_00001000   symlink, replaced atomically after a checkpoint is complete
 
 A checkpoint directory only gets its final name once every file is on disk, and `latest` is only
@@ -27,7 +28,6 @@ newer one is complete.
 from __future__ import annotations
 
 import errno
-import json
 import os
 import shutil
 from contextlib import contextmanager
@@ -38,11 +38,10 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file
 
-# the names of a run's checkpoint directories and how a path finds one: read by `assemble.open_weights` too
-from arforcing.assemble import STEP_DIR, complete_checkpoints, resolve_checkpoint, step_dir_name  # noqa: F401
-from arforcing.models.checkpoint import CheckpointError
+from arforcing.utils.artifacts import (
+    CheckpointError, complete_checkpoints, manifest, read_json, read_state, resolve_checkpoint, step_dir_name,
+)
 from arforcing.utils.digest import CHECKPOINT_HINT, DigestRecord, file_record, verify_weights
-from arforcing.utils.digest import sha256_file  # noqa: F401  (the digest of every checkpoint file)
 from arforcing.utils.io import DiskFullError, atomic_save_safetensors, atomic_write_json, atomic_write_text
 
 def save_tensors(path: Path, tensors: dict[str, torch.Tensor]) -> None:
@@ -65,17 +64,6 @@ def file_digests(ckpt_dir: Path) -> dict[str, dict[str, Any]]:
     for path in sorted(p for p in ckpt_dir.rglob("*") if p.is_file() and p.name != "state.json"):
         out[path.relative_to(ckpt_dir).as_posix()] = file_record(path)
     return out
-
-
-def read_state(ckpt_dir: Path) -> dict[str, Any]:
-    path = ckpt_dir / "state.json"
-    try:
-        state = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise CheckpointError(f"{path}: not valid JSON ({err}); the file is truncated or garbled") from err
-    if not isinstance(state, dict) or "step" not in state:
-        raise CheckpointError(f"{path}: expected a JSON object with 'step', got {str(state)[:80]!r}")
-    return state
 
 
 def verify_checkpoint(ckpt_dir: Path, state: dict[str, Any] | None = None) -> None:
@@ -197,7 +185,7 @@ def finalize_checkpoint(ckpt_root: Path, step: int, state: dict[str, Any], keep_
     """Rank 0, after every rank wrote its files: state.json last, rename, move `latest`, prune."""
     tmp = tmp_dir_for(ckpt_root, step)
     with _removed_on_failure(tmp):
-        atomic_write_json(tmp / "state.json", {**state, "files": file_digests(tmp)})
+        atomic_write_json(tmp / "state.json", {**state, **manifest("checkpoint"), "files": file_digests(tmp)})
     final = ckpt_root / step_dir_name(step)
     if final.exists():  # left by a run killed after the rename but before `latest` moved
         shutil.rmtree(final)
@@ -230,7 +218,7 @@ def read_checkpoint(ckpt_dir: Path) -> dict[str, Any]:
         "ema": load_tensors(ckpt_dir / "ema.safetensors"),
         "optimizer": unflatten_optimizer_state(
             load_tensors(ckpt_dir / "optimizer.safetensors"),
-            _read_json(ckpt_dir / "optimizer.json"),
+            read_json(ckpt_dir / "optimizer.json"),
         ),
         "objective": {},
     }
@@ -241,10 +229,3 @@ def read_checkpoint(ckpt_dir: Path) -> dict[str, Any]:
 
 def read_rng(ckpt_dir: Path, rank: int) -> dict[str, torch.Tensor]:
     return load_tensors(ckpt_dir / "rng" / f"rank_{rank}.safetensors")
-
-
-def _read_json(path: Path) -> Any:
-    try:
-        return json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise CheckpointError(f"{path}: not valid JSON ({err})") from err

@@ -126,13 +126,13 @@ def estimate_sampling_memory(checkpoint, rows: int, frames_per_row: int) -> Memo
     """A lower bound of the memory of sampling `rows` rollouts at once from `checkpoint` (a run or
     model directory), each holding its context plus `frames_per_row` latents: the latents, and one
     transformer block's activations (no gradients are kept). None when the architecture is unknown."""
-    from arforcing.assemble import open_weights
-    from arforcing.models.checkpoint import read_model_config
+    from arforcing.models.checkpoint import cdit_config
+    from arforcing.utils.artifacts import resolve
 
-    source = open_weights(checkpoint)
-    if not (source.directory / "config.json").is_file():
+    source = resolve(checkpoint, ("cdit", "checkpoint"))
+    if source.kind != "cdit":
         return None  # a checkpoint written before config.json: the check is skipped
-    c, _ = read_model_config(source.directory)
+    c = cdit_config(source)
     tokens = (c.input_size // c.patch_size) ** 2
     latent = c.in_channels * c.input_size**2
     return MemoryEstimate({

@@ -38,7 +38,7 @@ from typing import Any
 import yaml
 
 from arforcing.config import Config, config_to_dict
-from arforcing.models.checkpoint import CheckpointError
+from arforcing.utils.artifacts import CheckpointError
 from arforcing.training import checkpoint as ckpt
 from arforcing.utils.digest import CorruptWeightsError
 

@@ -26,7 +26,7 @@ def run_cli(*args):
 
 # ----------------------------------------------------------------------------- the contract
 def test_exit_codes_by_error_kind():
-    from arforcing.models.checkpoint import CheckpointError
+    from arforcing.utils.artifacts import CheckpointError
     from arforcing.training.run_dir import RunDirError
     from arforcing.utils.io import DiskFullError
 

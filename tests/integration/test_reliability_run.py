@@ -16,10 +16,11 @@ import pytest
 
 from test_trainer import make_toy_run, toy_config  # noqa: E402
 
-from arforcing.models.checkpoint import CheckpointError  # noqa: E402
 from arforcing.training import checkpoint as ckpt  # noqa: E402
 from arforcing.training.logging import read_metrics  # noqa: E402
 from arforcing.training.run_dir import RunDirError, RunLock, RunLockedError  # noqa: E402
+from arforcing.utils.artifacts import CheckpointError  # noqa: E402
+from arforcing.utils.digest import sha256_file  # noqa: E402
 from arforcing.utils.io import DiskFullError  # noqa: E402
 
 
@@ -191,7 +192,7 @@ def test_state_json_records_a_sha256_per_file(tmp_path):
     files = ckpt.read_state(latest)["files"]
     on_disk = {p.relative_to(latest).as_posix() for p in latest.rglob("*") if p.is_file()} - {"state.json"}
     assert set(files) == on_disk and "rng/rank_0.safetensors" in files
-    assert files["model.safetensors"]["sha256"] == ckpt.sha256_file(latest / "model.safetensors")
+    assert files["model.safetensors"]["sha256"] == sha256_file(latest / "model.safetensors")
 
 
 def test_flipped_bytes_in_a_checkpoint_are_detected(tmp_path):

@@ -10,9 +10,9 @@ from toys import perturbed_cdit
 from arforcing.cli import main
 from arforcing.models import CDiT_models
 from arforcing.models.checkpoint import (
-    CheckpointError, CheckpointMismatchError, infer_config, load_model, load_nwm_checkpoint, save_model,
-    strip_prefixes,
+    CheckpointMismatchError, infer_config, load_model, load_nwm_checkpoint, save_model, strip_prefixes,
 )
+from arforcing.utils.artifacts import CheckpointError
 
 KW = dict(input_size=8, context_size=3, in_channels=4)
 
@@ -142,7 +142,7 @@ def test_load_model_bad_config_names_field(tmp_path):
     (d / "config.json").write_text(json.dumps(raw))
     with pytest.raises(ValueError, match="unknown CDiT argument.*'hidden'"):
         load_model(d, which="model")
-    with pytest.raises(FileNotFoundError, match="not an arforcing model directory"):
+    with pytest.raises(FileNotFoundError, match="not an arforcing run or model directory"):
         load_model(tmp_path)
 
 

@@ -13,9 +13,8 @@ from huggingface_hub import constants  # noqa: E402
 
 from arforcing.cli import main  # noqa: E402
 from arforcing.models.checkpoint import load_model, save_model  # noqa: E402
-from arforcing.models.hub import (  # noqa: E402
-    NWM_DEFAULT_FILE, HubUnavailableError, PretrainedCDiT, looks_like_repo_id, nwm_checkpoint_file,
-)
+from arforcing.models.hub import NWM_DEFAULT_FILE, PretrainedCDiT, nwm_checkpoint_file  # noqa: E402
+from arforcing.utils.hub import HubUnavailableError, looks_like_repo_id  # noqa: E402
 
 KW = dict(input_size=8, context_size=3, in_channels=4)
 COMMIT = "0123456789abcdef0123456789abcdef01234567"

@@ -15,9 +15,8 @@ from arforcing.data.registry import DatasetSpec
 from arforcing.planning.parameterization import proposal_actions
 from arforcing.policies import build_policy, count_parameters, get_policy_config
 from arforcing.policies import waypoints as wp
-from arforcing.policies.checkpoint import (
-    CheckpointError, import_policy, load_policy, read_pickled_module, save_policy,
-)
+from arforcing.policies.checkpoint import import_policy, load_policy, read_pickled_module, save_policy
+from arforcing.utils.artifacts import CheckpointError
 
 
 def test_published_gnm_size_and_keys():

@@ -128,11 +128,11 @@ class SelfForcingObjective(Objective):
         # evaluated with; the reference recipe's teacher is the EMA too): critic == teacher at step 0
         pretrained = state["ema"]
         if self.cfg.teacher_init:
-            from arforcing.assemble import open_weights
             from arforcing.models.checkpoint import read_weights
+            from arforcing.utils.artifacts import resolve
 
-            source = open_weights(self.cfg.teacher_init)
-            pretrained = read_weights(source.ema if source.ema is not None else source.model)  # digest verified
+            source = resolve(self.cfg.teacher_init, ("cdit", "checkpoint"))
+            pretrained = read_weights(source.weights("ema" if "ema" in source.files else "model"))  # digest verified
         self.teacher = copy_with_weights(model, pretrained, device).eval().requires_grad_(False)
         self.critic = copy_with_weights(model, pretrained, device).train()
         self.critic_optimizer = torch.optim.AdamW(
