@@ -113,6 +113,20 @@ def predicts_residual(model: Any) -> bool:
     return False
 
 
+def condition(model: Any, x_cond: torch.Tensor, y: torch.Tensor, rel_t: torch.Tensor, **kwargs) -> Any:
+    """`model.condition(x_cond, y, rel_t, **kwargs)` of the model or the module a wrapper holds (DDP's
+    `.module`): what its forward takes as `cond`, built once per target frame.
+
+    kwargs: `context_noise_level`, `last_frame` (see `CDiT.condition`).
+    """
+    for target in wrapped_modules(model):
+        build = getattr(target, "condition", None)
+        if callable(build):
+            return build(x_cond, y, rel_t, **kwargs)
+    raise TypeError(f"{type(model).__name__} has no condition(x_cond, y, rel_t, ...): the world model builds "
+                    "the `cond` its forward takes with it (arforcing.models.CDiT.condition)")
+
+
 class ContextWindow:
     """The last K frames (B, K, C, H, W), oldest first, with their noise levels (B, K).
 
@@ -157,13 +171,9 @@ class ContextWindow:
             levels = torch.cat([levels[:, 1:], level.to(levels).view(-1, 1)], dim=1)
         return ContextWindow(frames, levels, clean)
 
-    def model_kwargs(self, noise_kwarg: str = "context_noise_level", residual: bool = False
-                     ) -> dict[str, torch.Tensor]:
-        """The model's context arguments: x_cond, the levels when the window keeps them, and with
-        `residual` (the model predicts x0 on the last frame) that frame before its context noise."""
-        kwargs = {"x_cond": self.frames}
-        if self.levels is not None:
-            kwargs[noise_kwarg] = self.levels
-        if residual and self._clean_last is not None:
-            kwargs["last_frame"] = self._clean_last
-        return kwargs
+    def condition(self, model: Any, y: torch.Tensor, rel_t: torch.Tensor) -> Any:
+        """`model`'s conditioning (`condition`) for the frame after this window: its frames, their
+        levels when the window keeps them and, for a model that predicts x0 on the last frame
+        (`predicts_residual`), that frame before its context noise."""
+        last = self._clean_last if predicts_residual(model) else None
+        return condition(model, self.frames, y, rel_t, context_noise_level=self.levels, last_frame=last)

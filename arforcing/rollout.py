@@ -10,14 +10,12 @@ appends it to the context and drops the oldest frame:
     ctx_{k+1} = cat(ctx_k[:, 1:], update(x_k))       update: arforcing.context.ContextUpdate
                                                      (as is, pixel round trip, context noise)
 
-B is any batch: samples, or samples x candidates for planning (`expand_candidates`). The
-model's context embedding (patchify + position embedding, `model.embed_context`) is computed
-once per generated frame and reused by all denoising steps when the model offers it; the
-context keys/values depend on the timestep and are recomputed inside the model. The action and
-rel_t embeddings (`model.embed_frame_condition`) are likewise computed once per frame: only the
-timestep embedding changes between denoising steps. A model built with `x0_residual` (x0 = last
-context frame + net) then also receives `last_frame = x_cond[:, -1]`, the one piece of the context
-the cached tokens no longer hold.
+B is any batch: samples, or samples x candidates for planning (`expand_candidates`). Each frame's
+conditioning (`model.condition(...)`: the context tokens and the action and rel_t embeddings) is
+built once and reused by all its denoising steps: only the timestep embedding changes between
+steps (the context keys/values depend on the timestep and are recomputed inside the model). A
+model built with `x0_residual` (x0 = last context frame + net) adds its output to the last context
+frame, or to its clean version when the rollout feeds frames back with context noise.
 
 Randomness comes only from `generator`: a torch.Generator shared by the batch, or a list of B
 generators (one per sample; then sample i's result does not depend on the rest of the batch).
@@ -26,12 +24,11 @@ Without one, a fresh generator seeded 0 is used (library code never touches the 
 
 from __future__ import annotations
 
-import inspect
 from typing import Any, Callable, Sequence
 
 import torch
 
-from arforcing.context import ContextUpdate, ContextWindow, wrapped_modules, predicts_residual
+from arforcing.context import ContextUpdate, ContextWindow, condition, predicts_residual
 from arforcing.diffusion import GaussianDiffusion, randn_like
 from arforcing.diffusion.noise import GeneratorLike
 
@@ -70,24 +67,6 @@ def sampling_chain(diffusion: GaussianDiffusion, steps: int | str | None) -> Gau
     return diffusion.respaced(steps)
 
 
-def _cache_method(model: Any, method: str, kwarg: str) -> Callable[..., torch.Tensor] | None:
-    """`model.<method>` (or that of a wrapped `.module`) if its forward takes `kwarg`.
-
-    embed_context -> context_tokens, embed_frame_condition -> frame_condition: the pieces of a
-    forward that stay fixed across the denoising steps of one frame.
-    """
-    for target in wrapped_modules(model):
-        fn = getattr(target, method, None)
-        if callable(fn):
-            try:
-                params = inspect.signature(target.forward).parameters
-            except (TypeError, ValueError, AttributeError):
-                return None
-            takes = kwarg in params or any(p.kind is p.VAR_KEYWORD for p in params.values())
-            return fn if takes else None
-    return None
-
-
 def _as_rel_t(rel_t, batch: int, steps: int, device, dtype) -> torch.Tensor:
     """scalar | (N,) | (B, N) -> (B, N) tensor."""
     r = torch.as_tensor(rel_t, dtype=dtype, device=device)
@@ -114,8 +93,8 @@ def _check_generator(generator: GeneratorLike, batch: int) -> GeneratorLike:
 def compile_for_sampling(model: torch.nn.Module, mode: str | None = None) -> torch.nn.Module:
     """`torch.compile(model)` for the samplers' many fixed-shape forwards (the `--compile` option).
 
-    The first frame pays the compile; the per-frame pieces (`embed_context`,
-    `embed_frame_condition`) stay eager, they run once per frame. `mode="reduce-overhead"` adds
+    The first frame pays the compile; `model.condition` stays eager, it runs once per frame.
+    `mode="reduce-overhead"` adds
     CUDA graphs on a GPU. Whether it pays is measured in benchmarks/levers.py.
     """
     return torch.compile(model, mode=mode, dynamic=False)
@@ -145,21 +124,8 @@ def sample_frame(
     x_cond[:, -1] (a context frame seen with context noise: its clean version; `ContextWindow`).
     """
     b, _, c, h, w = x_cond.shape
-    embed = _cache_method(model, "embed_context", "context_tokens")
-    levels = {} if context_noise_level is None else {"context_noise_level": context_noise_level}
-    if embed is not None:
-        kwargs = {"context_tokens": embed(x_cond, **levels)}
-        frame_condition = _cache_method(model, "embed_frame_condition", "frame_condition")
-        if frame_condition is not None:  # action and rel_t embeddings: once per frame, not per step
-            kwargs["frame_condition"] = frame_condition(y, rel_t)
-        else:
-            kwargs.update(y=y, rel_t=rel_t)
-        if predicts_residual(model):
-            kwargs["last_frame"] = x_cond[:, -1] if residual_frame is None else residual_frame
-    else:
-        kwargs = {"y": y, "x_cond": x_cond, "rel_t": rel_t, **levels}
-        if residual_frame is not None and predicts_residual(model):
-            kwargs["last_frame"] = residual_frame
+    last = residual_frame if residual_frame is not None and predicts_residual(model) else None
+    kwargs = {"cond": condition(model, x_cond, y, rel_t, context_noise_level=context_noise_level, last_frame=last)}
     shape = (b, c, h, w)
     noise = randn_like(torch.empty(shape, device=x_cond.device, dtype=x_cond.dtype), generator)
     if sampler == "renoise":

@@ -93,7 +93,7 @@ def main(argv=None) -> int:
             y = torch.stack([it["y"][0] for it in items]).float()
             rel_t = torch.stack([it["rel_t"][0] for it in items]).float()
             last = x_cond[:, -1]
-            kwargs = {"y": y, "x_cond": x_cond, "rel_t": rel_t}
+            kwargs = {"cond": model.condition(x_cond, y, rel_t)}
             b = len(items)
             t_rand = torch.randint(0, T, (b,), generator=g)
             noise = torch.randn(target.shape, generator=g)

@@ -105,7 +105,7 @@ def attention_rows(args) -> list[dict]:
 
     def forward(backend):
         with torch.no_grad(), attention_backend(backend):
-            return model(x, t, actions[:, 0], x_cond, torch.full((b,), 1 / 128))
+            return model(x, t, model.condition(x_cond, actions[:, 0], torch.full((b,), 1 / 128)))
 
     def frame(backend):
         with attention_backend(backend):

@@ -5,7 +5,7 @@
 
 Configurations: sampler DDPM-250, DDIM-25, DDIM-10 x batch 1 and 120 (120 = the planning
 candidates NWM rolls out at once). Each reports frames/s (batch x frames / wall time), the
-share of the wall time spent inside the model (forward + context embedding) and how many
+share of the wall time spent inside the model (forward + `condition`) and how many
 frames were timed: runs above `--max-sample-forwards` (batch x steps x frames) time fewer frames
 than 16 so the default run stays within a few minutes on a 2-core CPU; every frame costs the
 same, so frames/s is unaffected apart from noise.
@@ -38,18 +38,16 @@ BF16_PEAK_TFLOPS = [("H100 PCIe", 756.0), ("H100", 989.0), ("H200", 989.0), ("A1
 
 
 class TimedModel:
-    """Wraps a model and accumulates the wall time spent in it (forward and embed_context).
+    """Wraps a model and accumulates the wall time spent in it (`condition` and forward).
 
+    frame_cache off: the conditioning is rebuilt at every denoising step (the cost of a forward
+    that embeds the context, action and rel_t itself) instead of once per frame.
     On CUDA it synchronises around every call so the times are real; this costs a little
     throughput, so the frames/s of a run with timing on is a lower bound.
     """
 
     def __init__(self, model: torch.nn.Module, sync: bool, frame_cache: bool = True):
-        self.model, self.sync, self.seconds = model, sync, 0.0
-        if hasattr(model, "embed_context"):
-            self.embed_context = self._embed_context  # expose the context API only if the model has it
-        if frame_cache and hasattr(model, "embed_frame_condition"):
-            self.embed_frame_condition = self._embed_frame_condition  # off: y/rel_t embedded at every step
+        self.model, self.sync, self.seconds, self.frame_cache = model, sync, 0.0, frame_cache
 
     def _timed(self, fn, *args, **kwargs):
         if self.sync:
@@ -61,14 +59,16 @@ class TimedModel:
         self.seconds += time.perf_counter() - t0
         return out
 
-    def _embed_context(self, x_cond):
-        return self._timed(self.model.embed_context, x_cond)
+    def condition(self, *args, **kwargs):
+        if self.frame_cache:
+            return self._timed(self.model.condition, *args, **kwargs)
+        return args, kwargs  # embedded by every forward
 
-    def _embed_frame_condition(self, y, rel_t):
-        return self._timed(self.model.embed_frame_condition, y, rel_t)
-
-    def forward(self, x, t, **kwargs):
-        return self._timed(self.model, x, t, **kwargs)
+    def forward(self, x, t, cond):
+        if not self.frame_cache:
+            args, kwargs = cond
+            cond = self._timed(self.model.condition, *args, **kwargs)
+        return self._timed(self.model, x, t, cond)
 
     __call__ = forward
 
@@ -114,11 +114,11 @@ def bench_xl_cuda(batch: int, iters: int) -> dict:
     rel_t = torch.full((batch,), 1 / 128, device=device)
     with torch.no_grad(), torch.autocast("cuda", dtype=torch.bfloat16):
         for _ in range(3):
-            model(x, t, y, x_cond, rel_t)
+            model(x, t, model.condition(x_cond, y, rel_t))
         torch.cuda.synchronize()
         t0 = time.perf_counter()
         for _ in range(iters):
-            model(x, t, y, x_cond, rel_t)
+            model(x, t, model.condition(x_cond, y, rel_t))
         torch.cuda.synchronize()
     wall = time.perf_counter() - t0
     per_s = batch * iters / wall
@@ -147,8 +147,9 @@ def main(argv=None) -> int:
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     parser.add_argument("--xl-batch", type=int, default=32, help="CDiT-XL/2 forward batch on CUDA")
     parser.add_argument("--frame-cache", choices=("on", "off", "both"), default="on",
-                        help="embed y/rel_t once per frame (on), at every denoising step (off), or time both "
-                             "side by side and print the speed-up")
+                        help="build the conditioning (context tokens, action and rel_t embeddings) once per "
+                             "frame (on), at every denoising step (off), or time both side by side and print "
+                             "the speed-up")
     args = parser.parse_args(argv)
     caches = {"on": (True,), "off": (False,), "both": (False, True)}[args.frame_cache]
 

@@ -218,7 +218,9 @@ class Bench:
 
         def run(model):
             with torch.no_grad(), self.amp:
-                return model(x, t, y, x_cond, rel_t)
+                if model is ours:  # the same work: NWM's forward embeds the context and action too
+                    return ours(x, t, ours.condition(x_cond, y, rel_t))
+                return theirs(x, t, y, x_cond, rel_t)
 
         diff = (run(ours).float() - run(theirs).float()).abs().max().item()
         sec = interleaved({"ours": lambda: run(ours), "nwm": lambda: run(theirs)}, self.args.repeats)

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import torch
 
 from arforcing.config import ObjectiveConfig
+from arforcing.context import condition
 from arforcing.training.objectives import ForwardCount, Objective
 
 @dataclass
@@ -37,12 +38,17 @@ class Regression(Objective):
     def step(self, model, diffusion, batch, ctx):
         x0 = batch["x_target"][:, 0]
         with ctx.micro_step(final=True):
-            out = model(x0, torch.zeros(x0.shape[0], dtype=torch.long), batch["y"][:, 0], batch["x_cond"],
-                        batch["rel_t"][:, 0])
+            cond = condition(model, batch["x_cond"], batch["y"][:, 0], batch["rel_t"][:, 0])
+            out = model(x0, torch.zeros(x0.shape[0], dtype=torch.long), cond)
             loss = ((out[:, : x0.shape[1]] - x0) ** 2).mean()
             ctx.backward(loss)
         return {"loss": loss.detach(), "frames": torch.tensor(float(x0.shape[0])),
                 "samples": torch.tensor(float(x0.shape[0]))}
+
+
+def predict(model, x, t, y, x_cond, rel_t, **condition):
+    """One prediction from raw inputs: `model(x, t, model.condition(x_cond, y, rel_t, **condition))`."""
+    return model(x, t, model.condition(x_cond, y, rel_t, **condition))
 
 
 def perturbed_cdit(seed: int, name: str = "CDiT-N/2", **kwargs) -> torch.nn.Module:

@@ -2,8 +2,9 @@
 
     diffusion = create_diffusion("")        # training: 1000 steps, eps prediction, learned range
     sampler = create_diffusion("250")       # NWM evaluation chain (or diffusion.respaced("250"))
-    terms = diffusion.training_losses(model, x0, t, model_kwargs=dict(y=y, x_cond=x_cond, rel_t=rel_t))
-    x = sampler.p_sample_loop(model, x0.shape, noise=z, model_kwargs=..., generator=g)
+    cond = model.condition(x_cond, y, rel_t)  # a CDiT's conditioning, fixed across the steps of a frame
+    terms = diffusion.training_losses(model, x0, t, model_kwargs={"cond": cond})
+    x = sampler.p_sample_loop(model, x0.shape, noise=z, model_kwargs={"cond": cond}, generator=g)
 """
 
 from __future__ import annotations

@@ -11,11 +11,10 @@ order), so NWM checkpoints load with `strict=True`:
     out            = unpatchify(final_layer(tokens, c))                  (B, C_out, H, W)
     x0_residual:     out[:, :C] += x_cond[:, -1]  (x0 relative to the last context frame; ours)
 
-Efficiency: the context embedding (patchify, position embedding and the parameter-free
-LayerNorm every block applies to it) depends only on `x_cond`, so `embed_context` computes it
-once per generated frame and `forward(..., context_tokens=...)` reuses it across all denoising
-steps. The context keys/values are NOT cacheable: each block modulates the context with
-timestep-dependent shift/scale before projecting it.
+Calling convention: `cond = model.condition(x_cond, y, rel_t)` checks and embeds everything that
+is fixed for one target frame (the context tokens, with the parameter-free LayerNorm every block
+applies to them, and `time_emb + action_emb`) into a `Conditioning`; `model(x, t, cond)` adds only
+`t_emb(t)`, so a sampler embeds the context once per frame, not once per denoising step.
 """
 
 from __future__ import annotations
@@ -27,6 +26,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from arforcing.models.conditioning import Conditioning, check_forward, check_inputs
 from arforcing.models.embedders import ActionEmbedder, PatchEmbed, TimestepEmbedder
 from arforcing.models.layers import CDiTBlock, FinalLayer
 
@@ -183,45 +183,41 @@ class CDiT(nn.Module):
             nn.init.zeros_(layer.bias)
 
     # ------------------------------------------------------------------ conditioning
-    def embed_context(self, x_cond: torch.Tensor, context_noise_level: torch.Tensor | None = None) -> torch.Tensor:
-        """Context tokens for `forward(..., context_tokens=...)`.
+    def condition(self, x_cond: torch.Tensor, y: torch.Tensor, rel_t: torch.Tensor, *,
+                  context_noise_level: torch.Tensor | None = None, last_frame: torch.Tensor | None = None,
+                  drop_action: torch.Tensor | None = None) -> Conditioning:
+        """The `cond` of `forward`: checks the arguments (a ValueError names the first that does not
+        fit) and embeds them.
 
         x_cond: `(B, K, C, H, W)` context latents, oldest first (K = context_size).
-        context_noise_level: `(B, K)` per-frame noise level, only with `context_noise_embed=True`:
-            the diffusion timestep (original 1000-step numbering, like `t`; may be fractional)
-            at which each context frame was noised; 0 = clean. None = all clean.
-        Returns `(B, K*N, D)`: patch embedding + per-frame position embedding (+ noise-level
-        embedding), LayerNorm-ed (the blocks' parameter-free `norm_cond`, applied once here).
+        y: `(B, 3)` normalised action; rel_t: `(B,)` target frame offset / 128.
+        context_noise_level: `(B, K)`, only with `context_noise_embed=True`: the diffusion timestep
+            (original 1000-step numbering, like `t`; may be fractional) at which each context frame
+            was noised; 0 = clean. None = all clean.
+        last_frame: `(B, C, H, W)`, only with `x0_residual=True`: the frame the x0 residual is added
+            to, when it is not `x_cond[:, -1]` (a last context frame seen with context noise: its
+            clean version). None = `x_cond[:, -1]`.
+        drop_action: `(B,)` bool, True where the prediction is made without its action (the action
+            embedding zeroed, as `action_dropout` trains it).
         """
-        if x_cond.ndim != 5 or x_cond.shape[1] != self.context_size or x_cond.shape[2] != self.in_channels:
-            raise ValueError(
-                f"expected x_cond of shape (B, {self.context_size}, {self.in_channels}, H, W), "
-                f"got {tuple(x_cond.shape)}"
-            )
+        check_inputs(self.config, x_cond, y, rel_t, context_noise_level, last_frame, drop_action)
+        if self.x0_residual and last_frame is None:
+            last_frame = x_cond[:, -1]
+        return Conditioning(context_tokens=self._embed_context(x_cond, context_noise_level),
+                            frame_embedding=self.time_embedding(rel_t) + self.action_embedding(y, drop_action),
+                            last_frame=last_frame)
+
+    def _embed_context(self, x_cond: torch.Tensor, context_noise_level: torch.Tensor | None) -> torch.Tensor:
+        """`(B, K*N, D)`: patch embedding + per-frame position embedding (+ noise-level embedding),
+        LayerNorm-ed (the blocks' parameter-free `norm_cond`, applied once here)."""
         b, k = x_cond.shape[:2]
         tokens = self.x_embedder(x_cond.flatten(0, 1)).unflatten(0, (b, k)) + self.pos_embed[:k]
         if self.context_noise_embedder is not None:
             if context_noise_level is None:
                 context_noise_level = torch.zeros(b, k, device=x_cond.device)
-            if tuple(context_noise_level.shape) != (b, k):
-                raise ValueError(f"expected context_noise_level of shape ({b}, {k}), "
-                                 f"got {tuple(context_noise_level.shape)}")
             noise_emb = self.context_noise_embedder(context_noise_level.reshape(b * k))
             tokens = tokens + noise_emb.view(b, k, 1, self.hidden_size).to(tokens.dtype)
-        elif context_noise_level is not None:
-            raise ValueError("context_noise_level given, but this CDiT was built with context_noise_embed=False")
         return F.layer_norm(tokens.flatten(1, 2), (self.hidden_size,), eps=1e-6)
-
-    def embed_frame_condition(self, y: torch.Tensor, rel_t: torch.Tensor) -> torch.Tensor:
-        """The part of the adaLN condition that is fixed for one generated frame: `time_emb(rel_t) +
-        action_emb(y)`, `(B, D)`. Sampling computes it once per frame and passes it to every
-        denoising step as `forward(..., frame_condition=...)`; only `t_emb(t)` changes per step.
-
-        y: `(B, 3)` normalised action; rel_t: `(B,)` target frame offset / 128.
-        """
-        if tuple(rel_t.shape) != (y.shape[0],):
-            raise ValueError(f"expected rel_t of shape ({y.shape[0]},), got {tuple(rel_t.shape)}")
-        return self.time_embedding(rel_t) + self.action_embedding(y)
 
     def time_embedding(self, rel_t: torch.Tensor) -> torch.Tensor:
         """`time_embedder(time_scale * rel_t)`, `(B, D)`."""
@@ -240,95 +236,25 @@ class CDiT(nn.Module):
             emb = emb * (~drop).to(emb.device, emb.dtype)[:, None]
         return emb
 
-    def unconditional_frame_condition(self, rel_t: torch.Tensor) -> torch.Tensor:
-        """`embed_frame_condition` with no action (its embedding zero, as action dropout trains it)."""
-        return self.time_embedding(rel_t)
-
-    def embed_condition(self, t: torch.Tensor, y: torch.Tensor, rel_t: torch.Tensor) -> torch.Tensor:
-        """The vector every adaLN sees: `c (B, D) = t_emb(t) + (time_emb(rel_t) + action_emb(y))`.
-
-        t: `(B,)` diffusion timestep in the ORIGINAL 1000-step numbering (int or float); y, rel_t:
-        see `embed_frame_condition` (the same sum, so the cached and uncached paths agree bit for bit).
-        """
-        if tuple(t.shape) != (y.shape[0],):
-            raise ValueError(f"expected t of shape ({y.shape[0]},), got {tuple(t.shape)}")
-        return self.t_embedder(t) + self.embed_frame_condition(y, rel_t)
-
     # ------------------------------------------------------------------ forward
-    def forward(self, x: torch.Tensor, t: torch.Tensor, y: torch.Tensor | None = None,
-                x_cond: torch.Tensor | None = None, rel_t: torch.Tensor | None = None, *,
-                context_tokens: torch.Tensor | None = None, context_noise_level: torch.Tensor | None = None,
-                last_frame: torch.Tensor | None = None, frame_condition: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: Conditioning) -> torch.Tensor:
         """Predict noise (or x0, per the diffusion's parameterization; and variance values) for the target frame.
 
-        x: `(B, C, H, W)` noisy target latent; t: `(B,)`; y: `(B, 3)`; rel_t: `(B,)`;
-        x_cond: `(B, K, C, H, W)` context latents, OR context_tokens: `embed_context(x_cond)`
-        `(B or 1, K*N, D)` computed once and reused across denoising steps (pass exactly one;
-        a batch of 1 is broadcast, e.g. to many planning candidates).
-        context_noise_level: `(B, K)`, see `embed_context` (only together with x_cond).
-        last_frame: `(B or 1, C, H, W)`, only with x0_residual: the frame the residual is added
-            to, needed with context_tokens (which no longer hold it); with x_cond it defaults to
-            `x_cond[:, -1]` (given when that frame carries context noise: its clean version).
-        frame_condition: `(B or 1, D)` = `embed_frame_condition(y, rel_t)`, given INSTEAD of y and
-            rel_t (sampling reuses it across the denoising steps of a frame).
+        x: `(B, C, H, W)` noisy target latent; t: `(B,)` diffusion timestep in the ORIGINAL 1000-step
+        numbering (int or float); cond: `self.condition(x_cond, y, rel_t, ...)` for the same B.
         Returns `(B, 2C, H, W)` (prediction, variance values) if learn_sigma else `(B, C, H, W)`.
         """
-        if frame_condition is None and (y is None or rel_t is None):
-            raise ValueError("CDiT.forward needs y (B, 3) and rel_t (B,) (the target frame offset / 128), "
-                             "or frame_condition = embed_frame_condition(y, rel_t)")
-        if frame_condition is not None and (y is not None or rel_t is not None):
-            raise ValueError("CDiT.forward: frame_condition replaces y and rel_t; pass one or the other")
-        if (x_cond is None) == (context_tokens is None):
-            raise ValueError("CDiT.forward needs exactly one of x_cond or context_tokens")
-        if x.ndim != 4 or x.shape[1] != self.in_channels:
-            raise ValueError(f"expected x of shape (B, {self.in_channels}, H, W), got {tuple(x.shape)}")
-        b = x.shape[0]
-        last_frame = self._residual_base(x, x_cond, last_frame)
+        check_forward(self.config, self.context_size * self.num_patches, self.hidden_size, x, t, cond)
         tokens = self.x_embedder(x) + self.pos_embed[self.context_size:]
-        if context_tokens is None:
-            context_tokens = self.embed_context(x_cond, context_noise_level)
-        else:
-            if context_noise_level is not None:
-                raise ValueError("context_noise_level is part of context_tokens; pass it to embed_context")
-            expected = (self.context_size * self.num_patches, self.hidden_size)
-            if context_tokens.ndim != 3 or tuple(context_tokens.shape[1:]) != expected \
-                    or context_tokens.shape[0] not in (1, b):
-                raise ValueError(f"expected context_tokens of shape ({b} or 1, {expected[0]}, {expected[1]}) "
-                                 f"from embed_context, got {tuple(context_tokens.shape)}")
-        if context_tokens.shape[0] != b:
-            context_tokens = context_tokens.expand(b, -1, -1)
-        if frame_condition is None:
-            c = self.embed_condition(t, y, rel_t)
-        else:
-            if frame_condition.shape not in ((b, self.hidden_size), (1, self.hidden_size)) or tuple(t.shape) != (b,):
-                raise ValueError(f"expected frame_condition of shape ({b} or 1, {self.hidden_size}) and t of shape "
-                                 f"({b},), got {tuple(frame_condition.shape)} and {tuple(t.shape)}")
-            c = self.t_embedder(t) + frame_condition
+        c = self.t_embedder(t) + cond.frame_embedding
         for block in self.blocks:
-            tokens = block(tokens, c, context_tokens)
+            tokens = block(tokens, c, cond.context_tokens)
         out = self.unpatchify(self.final_layer(tokens, c))
-        if last_frame is None:
+        if cond.last_frame is None:
             return out
+        # x0 = last context frame + net on the prediction channels; the variance values stay as they are
         c_in = self.in_channels
-        return torch.cat([out[:, :c_in] + last_frame.to(out.dtype), out[:, c_in:]], dim=1)
-
-    def _residual_base(self, x: torch.Tensor, x_cond: torch.Tensor | None,
-                       last_frame: torch.Tensor | None) -> torch.Tensor | None:
-        """The frame the x0 residual is added to (None without x0_residual), checked."""
-        if not self.x0_residual:
-            if last_frame is not None:
-                raise ValueError("last_frame given, but this CDiT was built with x0_residual=False")
-            return None
-        if x_cond is not None and last_frame is None:
-            return x_cond[:, -1]
-        if last_frame is None:
-            raise ValueError("CDiT.forward with x0_residual=True and context_tokens needs last_frame (B, C, H, W): "
-                             "the last context frame, x_cond[:, -1], that the x0 residual is added to")
-        if last_frame.ndim != 4 or tuple(last_frame.shape[1:]) != tuple(x.shape[1:]) \
-                or last_frame.shape[0] not in (1, x.shape[0]):
-            raise ValueError(f"expected last_frame of shape ({x.shape[0]} or 1, {', '.join(map(str, x.shape[1:]))}), "
-                             f"got {tuple(last_frame.shape)}")
-        return last_frame
+        return torch.cat([out[:, :c_in] + cond.last_frame.to(out.dtype), out[:, c_in:]], dim=1)
 
     def unpatchify(self, tokens: torch.Tensor) -> torch.Tensor:
         """`(B, N, p*p*C_out) -> (B, C_out, H, W)`; per token the values are ordered (p_row, p_col, C)."""

@@ -80,12 +80,18 @@ def cleanup(env: DistEnv) -> None:
 
 
 def shard_fsdp(module: torch.nn.Module) -> torch.nn.Module:
-    """FSDP2: shard each transformer block, then the root (parameters become DTensors in place)."""
-    from torch.distributed.fsdp import fully_shard
+    """FSDP2: shard each transformer block, then the root (parameters become DTensors in place).
+
+    `condition` (the CDiT's embedding of the context, action and rel_t, called before its forward)
+    is registered as a forward method: it runs with the root's parameters gathered, like forward.
+    """
+    from torch.distributed.fsdp import fully_shard, register_fsdp_forward_method
 
     for block in getattr(module, "blocks", []):
         fully_shard(block)
     fully_shard(module)
+    if callable(getattr(module, "condition", None)):
+        register_fsdp_forward_method(module, "condition")
     return module
 
 

@@ -24,6 +24,8 @@ from typing import Any
 
 import torch
 
+from arforcing.context import condition
+
 VAL_SPLIT = "test"
 VAL_ITEMS = 64
 VAL_BUCKETS = 8
@@ -105,8 +107,10 @@ class Validator:
                 x_cond = torch.stack([c["x_cond"] for c in chunk])
                 x0 = torch.cat([c["x_target"] for c in chunk])  # (N, C, H, W), N = sum of goals
                 goals = [c["x_target"].shape[0] for c in chunk]
-                kwargs = {"y": torch.cat([c["y"] for c in chunk]), "rel_t": torch.cat([c["rel_t"] for c in chunk]),
-                          "x_cond": x_cond.repeat_interleave(torch.tensor(goals, device=self.device), dim=0)}
+                with self._autocast():  # one conditioning serves every stratum
+                    cond = condition(model, x_cond.repeat_interleave(torch.tensor(goals, device=self.device), dim=0),
+                                     torch.cat([c["y"] for c in chunk]), torch.cat([c["rel_t"] for c in chunk]))
+                kwargs = {"cond": cond}
                 for b, (_, _, t) in enumerate(self.buckets):
                     noise = torch.cat([self._noise(start + j, b, c["x_target"].shape) for j, c in enumerate(chunk)])
                     tt = torch.full((x0.shape[0],), t, dtype=torch.long, device=self.device)

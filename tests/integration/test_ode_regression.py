@@ -40,8 +40,8 @@ def test_the_regressed_points_lie_on_the_teachers_ddim_trajectory(pretrained):
     diffusion = create_diffusion("")
     g = torch.Generator().manual_seed(3)
     noise = torch.randn(B, C, S, S, generator=g)
-    kwargs = {"x_cond": torch.randn(B, K, C, S, S, generator=g), "y": torch.rand(B, 3, generator=g),
-              "rel_t": torch.full((B,), 1 / 128)}
+    x_cond, y = torch.randn(B, K, C, S, S, generator=g), torch.rand(B, 3, generator=g)
+    kwargs = {"cond": objective.teacher.condition(x_cond, y, torch.full((B,), 1 / 128))}
     points, end = objective.trajectory(diffusion, noise, kwargs)
     assert points.shape == (4, B, C, S, S) and torch.equal(points[0], noise)  # t = 999 is where it starts
     chain = diffusion.respaced("trailing8")

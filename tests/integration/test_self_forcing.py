@@ -108,9 +108,12 @@ class Recorder(torch.nn.Module):
         super().__init__()
         self.model, self.calls = model, []
 
-    def forward(self, x, t, **kwargs):
+    def condition(self, *args, **kwargs):
+        return self.model.condition(*args, **kwargs)
+
+    def forward(self, x, t, cond):
         self.calls.append({"t": t.clone(), "grad": torch.is_grad_enabled(), "x": x.detach().clone()})
-        return self.model(x, t, **kwargs)
+        return self.model(x, t, cond)
 
 
 class ConstantScore(torch.nn.Module):
@@ -120,7 +123,10 @@ class ConstantScore(torch.nn.Module):
         super().__init__()
         self.value = value
 
-    def forward(self, x, t, **kwargs):
+    def condition(self, *args, **kwargs):
+        return None  # conditions on nothing
+
+    def forward(self, x, t, cond):
         return torch.cat([torch.full_like(x, self.value), torch.zeros_like(x)], dim=1)
 
 
@@ -417,7 +423,10 @@ class ZeroEps(torch.nn.Module):
         super().__init__()
         self.calls = []
 
-    def forward(self, x, t, **kwargs):
+    def condition(self, *args, **kwargs):
+        return None  # conditions on nothing
+
+    def forward(self, x, t, cond):
         self.calls.append((x.clone(), t.clone()))
         return torch.zeros(x.shape[0], 2 * x.shape[1], *x.shape[2:])
 

@@ -144,6 +144,9 @@ class NaNAt(torch.nn.Module):
         super().__init__()
         self.model, self.at, self.calls = model, at, 0
 
+    def condition(self, *args, **kwargs):
+        return self.model.condition(*args, **kwargs)
+
     def forward(self, *args, **kwargs):
         self.calls += 1
         out = self.model(*args, **kwargs)

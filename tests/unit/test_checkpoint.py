@@ -5,7 +5,7 @@ import json
 
 import pytest
 import torch
-from toys import perturbed_cdit
+from toys import perturbed_cdit, predict
 
 from arforcing.cli import main
 from arforcing.models import CDiT_models
@@ -60,7 +60,7 @@ def test_import_nwm_ema_by_default_with_prefixes(tmp_path):
     raw, _, _ = load_nwm_checkpoint(path, which="model")
     assert _same(raw, model)
     with torch.no_grad():
-        torch.testing.assert_close(loaded(*_inputs()), ema(*_inputs()), atol=0, rtol=0)
+        torch.testing.assert_close(predict(loaded, *_inputs()), predict(ema, *_inputs()), atol=0, rtol=0)
 
 
 def test_config_from_args_dict_and_from_shapes(tmp_path):

@@ -16,10 +16,11 @@ def test_math_backend_equals_sdpa_in_a_cdit_forward():
     x, x_cond = torch.randn(3, 4, 8, 8, generator=g), torch.randn(3, 2, 4, 8, 8, generator=g)
     t, y, rel_t = torch.tensor([1, 500, 999]), torch.rand(3, 3, generator=g), torch.full((3,), 1 / 128)
     with torch.no_grad():
-        sdpa = model(x, t, y, x_cond, rel_t)
+        cond = model.condition(x_cond, y, rel_t)
+        sdpa = model(x, t, cond)
         with attention_backend("math"):
-            math_out = model(x, t, y, x_cond, rel_t)
-        again = model(x, t, y, x_cond, rel_t)  # the context manager restored the default
+            math_out = model(x, t, cond)
+        again = model(x, t, cond)  # the context manager restored the default
     assert sdpa.abs().max() > 1e-2  # a non-trivial output
     torch.testing.assert_close(math_out, sdpa, rtol=1e-5, atol=1e-5)
     assert torch.equal(again, sdpa)

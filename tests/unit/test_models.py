@@ -1,13 +1,15 @@
-"""CDiT: NWM state_dict and function (reference fixtures), registry sizes, init, caching, options."""
+"""CDiT: NWM state_dict and function (reference fixtures), registry sizes, init, conditioning, options."""
 
+import dataclasses
 import json
 from pathlib import Path
 
 import pytest
 import torch
 from safetensors.torch import load_file
+from toys import predict
 
-from arforcing.models import CDiT, CDiT_models, CDiTConfig, model_config, size_name
+from arforcing.models import CDiT, CDiT_models, CDiTConfig, Conditioning, model_config, size_name
 
 TINY_KW = dict(input_size=8, context_size=4, patch_size=2, in_channels=4, hidden_size=64, depth=2,
                num_heads=4, mlp_ratio=4.0, learn_sigma=True)
@@ -60,12 +62,15 @@ def test_reference_output_and_intermediates(tiny):
     handles = [model.get_submodule(n).register_forward_hook(hook(n)) for n in names]
     try:
         with torch.no_grad():
-            out = model(inp["x"], inp["t"], inp["y"], inp["x_cond"], inp["rel_t"])
+            cond = model.condition(inp["x_cond"], inp["y"], inp["rel_t"])
+            out = model(inp["x"], inp["t"], cond)
     finally:
         for h in handles:
             h.remove()
+    # condition patch-embeds the context before forward embeds the target; NWM's forward does the target first
+    got["x_embedder"], got["x_embedder.call1"] = got["x_embedder.call1"], got["x_embedder"]
     with torch.no_grad():
-        got["c"] = model.embed_condition(inp["t"], inp["y"], inp["rel_t"])  # the vector forward uses
+        got["c"] = model.t_embedder(inp["t"]) + cond.frame_embedding  # the vector forward uses
     assert set(got) == set(ref)
     for key, value in ref.items():
         # Observed max |diff| ~7e-6 (blocks.1): float32 sin/cos of t=900 amplify 1-ulp
@@ -74,75 +79,72 @@ def test_reference_output_and_intermediates(tiny):
     torch.testing.assert_close(out, load_file(str(d / "outputs.safetensors"))["out"], **TOL)
 
 
-def test_reference_batch_independence_and_kwargs_call(tiny):
+def test_reference_batch_independence(tiny):
     model, inp, d = tiny
     with torch.no_grad():
-        full = model(**inp)
-        one = model(**{k: v[1:] for k, v in inp.items()})
+        full = predict(model, **inp)
+        one = predict(model, **{k: v[1:] for k, v in inp.items()})
     torch.testing.assert_close(one, full[1:], atol=1e-5, rtol=1e-5)
     assert full.shape == (2, 8, 8, 8)
 
 
-def test_context_tokens_cached_equals_uncached(tiny):
+def test_one_conditioning_serves_every_denoising_step(tiny):
+    """A Conditioning holds nothing that depends on t: built once, it gives the outputs of one built
+    for each step, bit for bit (what the samplers rely on)."""
     model, inp, _ = tiny
     with torch.no_grad():
-        ref = model(**inp)
-        ctx = model.embed_context(inp["x_cond"])
-        assert ctx.shape == (2, 4 * 16, 64)
-        cached = model(inp["x"], inp["t"], inp["y"], rel_t=inp["rel_t"], context_tokens=ctx)
-        # the same tokens serve a second denoising step with another t
-        t2 = torch.tensor([500, 3])
-        torch.testing.assert_close(model(inp["x"], t2, inp["y"], rel_t=inp["rel_t"], context_tokens=ctx),
-                                   model(inp["x"], t2, inp["y"], inp["x_cond"], inp["rel_t"]), atol=0, rtol=0)
-        # a batch-1 context broadcasts over candidates
-        many = model(inp["x"][:1].expand(3, -1, -1, -1), inp["t"][:1].expand(3), inp["y"][:1].expand(3, -1),
-                     rel_t=inp["rel_t"][:1].expand(3), context_tokens=ctx[:1])
-    assert torch.equal(cached, ref)
-    torch.testing.assert_close(many, ref[:1].expand(3, -1, -1, -1), atol=1e-6, rtol=1e-6)
-
-
-def test_frame_condition_cached_equals_uncached(tiny):
-    """The action + rel_t embedding, computed once per frame, gives bit-identical outputs at any t."""
-    model, inp, _ = tiny
-    with torch.no_grad():
-        ctx = model.embed_context(inp["x_cond"])
-        fc = model.embed_frame_condition(inp["y"], inp["rel_t"])
-        assert fc.shape == (2, 64)
+        cond = model.condition(inp["x_cond"], inp["y"], inp["rel_t"])
+        assert cond.context_tokens.shape == (2, 4 * 16, 64) and cond.frame_embedding.shape == (2, 64)
+        assert cond.last_frame is None and cond.batch == 2
         for t in (inp["t"], torch.tensor([500, 3]), torch.tensor([0, 999])):
-            ref = model(inp["x"], t, inp["y"], inp["x_cond"], inp["rel_t"])
-            assert torch.equal(model(inp["x"], t, context_tokens=ctx, frame_condition=fc), ref)
-            assert torch.equal(model(inp["x"], t, x_cond=inp["x_cond"], frame_condition=fc), ref)
-    with pytest.raises(ValueError, match="replaces y and rel_t"):
-        model(inp["x"], inp["t"], inp["y"], context_tokens=ctx, frame_condition=fc)
-    with pytest.raises(ValueError, match="needs y"):
-        model(inp["x"], inp["t"], context_tokens=ctx)
-    with pytest.raises(ValueError, match="frame_condition of shape"):
-        model(inp["x"], inp["t"], context_tokens=ctx, frame_condition=fc[:, :10])
+            assert torch.equal(model(inp["x"], t, cond), predict(model, **{**inp, "t": t}))
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cond.last_frame = inp["x"]
 
 
-def test_forward_argument_errors(tiny):
+def test_condition_errors_name_the_argument_and_its_shape(tiny):
     model, inp, _ = tiny
-    ctx = model.embed_context(inp["x_cond"])
-    with pytest.raises(ValueError, match="exactly one of x_cond or context_tokens"):
-        model(inp["x"], inp["t"], inp["y"], inp["x_cond"], inp["rel_t"], context_tokens=ctx)
-    with pytest.raises(ValueError, match="exactly one"):
-        model(inp["x"], inp["t"], inp["y"], rel_t=inp["rel_t"])
-    with pytest.raises(ValueError, match="context_tokens of shape"):
-        model(inp["x"], inp["t"], inp["y"], rel_t=inp["rel_t"], context_tokens=ctx[:, :10])
-    with pytest.raises(ValueError, match=r"x_cond of shape \(B, 4, 4"):
-        model(inp["x"], inp["t"], inp["y"], inp["x_cond"][:, :3], inp["rel_t"])
-    with pytest.raises(ValueError, match="rel_t"):
-        model(inp["x"], inp["t"], inp["y"], inp["x_cond"], inp["rel_t"][:1])
-    with pytest.raises(ValueError, match="context_noise_embed=False"):
-        model(**inp, context_noise_level=torch.zeros(2, 4))
+    x_cond, y, rel_t = inp["x_cond"], inp["y"], inp["rel_t"]
+    with pytest.raises(ValueError, match=r"x_cond \(context latents, oldest first\) must have shape "
+                                         r"\(\?, 4, 4, 8, 8\), got shape \(2, 3, 4, 8, 8\)"):
+        model.condition(x_cond[:, :3], y, rel_t)
+    with pytest.raises(ValueError, match=r"x_cond .* got NoneType"):
+        model.condition(None, y, rel_t)
+    with pytest.raises(ValueError, match=r"y \(the normalised action\) must have shape \(2, 3\), got shape \(2, 2\)"):
+        model.condition(x_cond, y[:, :2], rel_t)
+    with pytest.raises(ValueError, match=r"rel_t \(the target frame offset / 128\) must have shape \(2,\), "
+                                         r"got shape \(1,\)"):
+        model.condition(x_cond, y, rel_t[:1])
+    with pytest.raises(ValueError, match="context_noise_level given, but .* context_noise_embed=False"):
+        model.condition(x_cond, y, rel_t, context_noise_level=torch.zeros(2, 4))
+    with pytest.raises(ValueError, match="last_frame given, but this CDiT was built with x0_residual=False"):
+        model.condition(x_cond, y, rel_t, last_frame=inp["x"])
+    with pytest.raises(ValueError, match=r"drop_action .* must have shape \(2,\)"):
+        model.condition(x_cond, y, rel_t, drop_action=torch.ones(3, dtype=torch.bool))
+    with pytest.raises(ValueError, match="drop_action must be a bool tensor"):
+        model.condition(x_cond, y, rel_t, drop_action=torch.ones(2))
+
+
+def test_forward_errors_name_what_does_not_fit_the_conditioning(tiny):
+    model, inp, _ = tiny
+    cond = model.condition(inp["x_cond"], inp["y"], inp["rel_t"])
+    with pytest.raises(ValueError, match=r"x must have shape \(2, 4, 8, 8\) \(cond's batch\), got \(1, 4, 8, 8\)"):
+        model(inp["x"][:1], inp["t"][:1], cond)
+    with pytest.raises(ValueError, match=r"t must have shape \(2,\)"):
+        model(inp["x"], inp["t"][:1], cond)
+    with pytest.raises(ValueError, match="cond must be the Conditioning of model.condition"):
+        model(inp["x"], inp["t"], inp["y"])
+    other = CDiT(**{**TINY_KW, "context_size": 2})
+    with pytest.raises(ValueError, match="another configuration"):
+        model(inp["x"], inp["t"], other.condition(inp["x_cond"][:, :2], inp["y"], inp["rel_t"]))
 
 
 def test_bf16_autocast_close_to_fp32(tiny):
     model, inp, _ = tiny
     with torch.no_grad():
-        ref = model(**inp)
+        ref = predict(model, **inp)
         with torch.autocast("cpu", dtype=torch.bfloat16):
-            out = model(**inp)
+            out = predict(model, **inp)
     assert torch.isfinite(out).all()
     rel = ((out.float() - ref).norm() / ref.norm()).item()
     assert rel < 0.03, rel  # NWM's own bf16 vs fp32: 0.75% relative L2
@@ -253,7 +255,7 @@ def test_init_semantics_and_generator():
     assert w.abs().max() <= (6 / (d + w[0].numel())) ** 0.5  # xavier of the (D, C*p*p) view
     assert abs(sd["blocks.0.cttn.bias_k"].std().item() - d**-0.5) < 0.2 * d**-0.5  # xavier-normal
     inp = _inputs(model)
-    assert not model(**inp).any()  # adaLN-Zero: a fresh model outputs exactly 0
+    assert not predict(model, **inp).any()  # adaLN-Zero: a fresh model outputs exactly 0
 
 
 # ------------------------------------------------------------------ context noise embedding
@@ -271,25 +273,24 @@ def test_context_noise_embed_off_keeps_nwm_keys_and_on_is_identity_at_init():
     noisy.eval()
     inp = _inputs(trained)
     with torch.no_grad():
-        ref = trained(**inp)
-        assert torch.equal(noisy(**inp, context_noise_level=torch.tensor([[0.0, 500.0], [999.0, 20.0]])), ref)
-        assert torch.equal(noisy(**inp), ref)
+        ref = predict(trained, **inp)
+        levels = torch.tensor([[0.0, 500.0], [999.0, 20.0]])
+        assert torch.equal(predict(noisy, **inp, context_noise_level=levels), ref)
+        assert torch.equal(predict(noisy, **inp), ref)
         # once trained (non-zero output layer) the level changes the prediction, per frame
         torch.nn.init.normal_(noisy.context_noise_embedder.mlp[2].weight, generator=torch.Generator().manual_seed(1))
-        a = noisy(**inp, context_noise_level=torch.tensor([[0.0, 0.0], [0.0, 0.0]]))
-        b = noisy(**inp, context_noise_level=torch.tensor([[0.0, 300.0], [0.0, 0.0]]))
-        assert torch.equal(a, noisy(**inp))  # None means clean (level 0)
+        a = predict(noisy, **inp, context_noise_level=torch.tensor([[0.0, 0.0], [0.0, 0.0]]))
+        b = predict(noisy, **inp, context_noise_level=torch.tensor([[0.0, 300.0], [0.0, 0.0]]))
+        assert torch.equal(a, predict(noisy, **inp))  # None means clean (level 0)
         assert not torch.allclose(a[0], b[0]) and torch.equal(a[1], b[1])
-        ctx = noisy.embed_context(inp["x_cond"], torch.tensor([[0.0, 300.0], [0.0, 0.0]]))
-        torch.testing.assert_close(noisy(inp["x"], inp["t"], inp["y"], rel_t=inp["rel_t"], context_tokens=ctx), b)
-    with pytest.raises(ValueError, match=r"context_noise_level of shape \(2, 2\)"):
-        noisy(**inp, context_noise_level=torch.zeros(2))
+    with pytest.raises(ValueError, match=r"context_noise_level .* must have shape \(2, 2\)"):
+        predict(noisy, **inp, context_noise_level=torch.zeros(2))
 
 
 def test_gradients_flow_to_every_parameter():
     model = _random_model(input_size=8, context_size=2, context_noise_embed=True).train()
     inp = _inputs(model)
-    model(**inp, context_noise_level=torch.rand(2, 2) * 1000).square().mean().backward()
+    predict(model, **inp, context_noise_level=torch.rand(2, 2) * 1000).square().mean().backward()
     no_grad = [k for k, p in model.named_parameters() if p.grad is None or not p.grad.any()]
     assert not no_grad
 
@@ -301,8 +302,8 @@ def test_action_scale_multiplies_the_action_before_the_embedding_and_keeps_the_s
     scaled.load_state_dict(trained.state_dict(), strict=True)
     inp = _inputs(trained)
     with torch.no_grad():
-        assert torch.equal(scaled(**inp), trained(**{**inp, "y": inp["y"] * 10.0}))
-        assert not torch.allclose(scaled(**inp), trained(**inp))
+        assert torch.equal(predict(scaled, **inp), predict(trained, **{**inp, "y": inp["y"] * 10.0}))
+        assert not torch.allclose(predict(scaled, **inp), predict(trained, **inp))
     assert model_config("CDiT-N/2").action_scale == 1.0  # NWM's function by default
     with pytest.raises(ValueError, match="action_scale"):
         CDiT_models["CDiT-N/2"](input_size=8, context_size=2, action_scale=0.0)
@@ -314,19 +315,17 @@ def test_action_guidance_contrasts_the_prediction_with_and_without_the_action():
     model = _random_model(input_size=8, context_size=2, x0_residual=True, learn_sigma=False)
     inp = _inputs(model)
     with torch.no_grad():
-        cond = model(**inp)
-        no_action = model(inp["x"], inp["t"], x_cond=inp["x_cond"],
-                          frame_condition=model.unconditional_frame_condition(inp["rel_t"]))
+        cond = predict(model, **inp)
+        no_action = predict(model, **inp, drop_action=torch.ones(2, dtype=torch.bool))
         assert not torch.allclose(cond, no_action)
-        torch.testing.assert_close(ActionGuidance(model, 1.0)(**inp), cond)
-        torch.testing.assert_close(ActionGuidance(model, 0.0)(**inp), no_action)
+        # the prediction without the action is the one with a zero action embedding (what dropout trains)
+        frame = model.condition(inp["x_cond"], inp["y"], inp["rel_t"], drop_action=torch.tensor([True, False]))
+        assert torch.equal(frame.frame_embedding[0], model.time_embedding(inp["rel_t"])[0])
+        torch.testing.assert_close(predict(ActionGuidance(model, 1.0), **inp), cond)
+        torch.testing.assert_close(predict(ActionGuidance(model, 0.0), **inp), no_action)
         guided = ActionGuidance(model, 3.0)
-        torch.testing.assert_close(guided(**inp), no_action + 3.0 * (cond - no_action))
-        # the caching hooks the rollout uses give the same result
-        cached = guided(inp["x"], inp["t"], context_tokens=guided.embed_context(inp["x_cond"]),
-                        frame_condition=guided.embed_frame_condition(inp["y"], inp["rel_t"]),
-                        last_frame=inp["x_cond"][:, -1])
-        torch.testing.assert_close(cached, guided(**inp))
+        torch.testing.assert_close(predict(guided, **inp), no_action + 3.0 * (cond - no_action))
+        assert guided.condition(inp["x_cond"], inp["y"], inp["rel_t"]).batch == 4  # with and without the action
     with pytest.raises(ValueError, match="guidance scale"):
         ActionGuidance(model, float("nan"))
 
@@ -355,7 +354,7 @@ def test_time_scale_multiplies_rel_t_before_the_embedding_and_keeps_the_state_di
     scaled.load_state_dict(trained.state_dict(), strict=True)
     inp = _inputs(trained)
     with torch.no_grad():
-        assert torch.equal(scaled(**inp), trained(**{**inp, "rel_t": inp["rel_t"] * 4.0}))
+        assert torch.equal(predict(scaled, **inp), predict(trained, **{**inp, "rel_t": inp["rel_t"] * 4.0}))
     assert model_config("CDiT-N/2").time_scale == 1.0
     with pytest.raises(ValueError, match="time_scale"):
         CDiT_models["CDiT-N/2"](input_size=8, context_size=2, time_scale=-1.0)

@@ -60,17 +60,22 @@ def grads(model):
 
 
 class Recorder(torch.nn.Module):
-    """Wraps a model and records every call's inputs (and keeps the grad graph intact)."""
+    """Wraps a model and records every forward's x, t, grad mode and the inputs its conditioning was
+    built from (and keeps the grad graph intact)."""
 
     def __init__(self, model):
         super().__init__()
         self.model = model
         self.calls = []
 
-    def forward(self, x, t, **kwargs):
-        self.calls.append({"x": x.detach().clone(), "t": t.clone(), "grad": torch.is_grad_enabled(),
-                           **{k: v.detach().clone() for k, v in kwargs.items()}})
-        return self.model(x, t, **kwargs)
+    def condition(self, x_cond, y, rel_t, **kwargs):
+        inputs = {"x_cond": x_cond, "y": y, "rel_t": rel_t, **{k: v for k, v in kwargs.items() if v is not None}}
+        return self.model.condition(x_cond, y, rel_t, **kwargs), {k: v.detach().clone() for k, v in inputs.items()}
+
+    def forward(self, x, t, cond):
+        cond, inputs = cond
+        self.calls.append({"x": x.detach().clone(), "t": t.clone(), "grad": torch.is_grad_enabled(), **inputs})
+        return self.model(x, t, cond)
 
 
 def test_registry_and_unknown_objective():
@@ -95,8 +100,8 @@ def test_ar_accumulated_gradient_equals_one_graph_mean_loss():
     for i in range(L):
         t = torch.randint(0, diffusion.num_timesteps, (B,), generator=g)
         noise = torch.randn(batch["x_target"][:, i].shape, generator=g)
-        out = diffusion.training_losses(model, batch["x_target"][:, i], t, noise=noise, model_kwargs={
-            "y": batch["y"][:, i], "x_cond": context, "rel_t": batch["rel_t"][:, i]})
+        cond = model.condition(context, batch["y"][:, i], batch["rel_t"][:, i])
+        out = diffusion.training_losses(model, batch["x_target"][:, i], t, noise=noise, model_kwargs={"cond": cond})
         losses.append(out["loss"].mean())
         context = torch.cat([context[:, 1:], out["pred_xstart"].detach()[:, None]], dim=1)
     mean_loss = torch.stack(losses).mean()
@@ -138,7 +143,7 @@ def test_ar_no_gradient_reaches_previous_prediction():
         assert torch.equal(cur["x_cond"][:, :-1], prev["x_cond"][:, 1:])
     # control: the hook does fire when a gradient does reach x̂0
     batch = ar_batch()
-    kwargs = {"y": batch["y"][:, 0], "x_cond": batch["x_cond"], "rel_t": batch["rel_t"][:, 0]}
+    kwargs = {"cond": model.condition(batch["x_cond"], batch["y"][:, 0], batch["rel_t"][:, 0])}
     Capture().training_losses(model, batch["x_target"][:, 0], torch.tensor([5, 500]), model_kwargs=kwargs)
     captured[-1][0].sum().backward()
     assert captured[-1][1] and captured[-1][1][0] > 0
@@ -161,8 +166,8 @@ def test_ar_capped_t_context_is_extra_nograd_forward_at_capped_t():
     assert torch.equal(model.calls[1]["t"], t_c)
     x_tc = diffusion.q_sample(batch["x_target"][:, 0], t_c, noise=noise)
     with torch.no_grad():
-        want = diffusion.p_mean_variance(base, x_tc, t_c, model_kwargs={
-            "y": batch["y"][:, 0], "x_cond": batch["x_cond"], "rel_t": batch["rel_t"][:, 0]})["pred_xstart"]
+        cond = base.condition(batch["x_cond"], batch["y"][:, 0], batch["rel_t"][:, 0])
+        want = diffusion.p_mean_variance(base, x_tc, t_c, model_kwargs={"cond": cond})["pred_xstart"]
     got = model.calls[2]["x_cond"][:, -1]
     assert torch.allclose(got, want, atol=1e-6)
     # a cap above every t gives back the training forward's own x̂0
@@ -188,8 +193,8 @@ def test_ar_sampler_context_is_a_k_step_ddim_sample():
     torch.randint(0, 1000, (B,), generator=g)
     torch.randn(B, C, S, S, generator=g)
     z = torch.randn(B, C, S, S, generator=g)
-    want = diffusion.respaced("trailing3").ddim_sample_loop(base, (B, C, S, S), noise=z, model_kwargs={
-        "y": batch["y"][:, 0], "x_cond": batch["x_cond"], "rel_t": batch["rel_t"][:, 0]})
+    cond = base.condition(batch["x_cond"], batch["y"][:, 0], batch["rel_t"][:, 0])
+    want = diffusion.respaced("trailing3").ddim_sample_loop(base, (B, C, S, S), noise=z, model_kwargs={"cond": cond})
     assert torch.allclose(model.calls[4]["x_cond"][:, -1], want, atol=1e-6)
 
 
@@ -294,10 +299,9 @@ def test_parallel_loss_and_gradient_match_independent_targets():
     losses = []
     for n in range(B * G):  # each target alone: an independent diffusion sample with its own t
         b, j = divmod(n, G)
+        cond = model.model.condition(batch["x_cond"][b][None], batch["y"][b, j][None], batch["rel_t"][b, j][None])
         out = diffusion.training_losses(model.model, batch["x_target"][b, j][None], t[n:n + 1],
-                                        noise=noise[n:n + 1], model_kwargs={
-                                            "y": batch["y"][b, j][None], "x_cond": batch["x_cond"][b][None],
-                                            "rel_t": batch["rel_t"][b, j][None]})
+                                        noise=noise[n:n + 1], model_kwargs={"cond": cond})
         losses.append(out["loss"])
     ref = torch.cat(losses).mean()
     ref.backward()

@@ -6,6 +6,7 @@ import json
 
 import pytest
 import torch
+from toys import predict
 
 from arforcing.config import Config, ConfigError, load_config
 from arforcing.training.objectives.ar_forcing import ARForcingConfig
@@ -46,7 +47,7 @@ def inputs(batch=2, seed=1):
 def test_fresh_residual_model_outputs_the_last_context_frame(learn_sigma):
     inp = inputs()
     with torch.no_grad():
-        out = fresh(learn_sigma=learn_sigma)(**inp)
+        out = predict(fresh(learn_sigma=learn_sigma), **inp)
     assert out.shape == (2, 2 * C if learn_sigma else C, S, S)
     assert torch.equal(out[:, :C], inp["x_cond"][:, -1])
     assert torch.equal(out[:, C:], torch.zeros_like(out[:, C:]))  # variance values untouched
@@ -57,7 +58,7 @@ def test_residual_adds_the_last_frame_to_the_plain_output_only():
     res, plain = randomised(True), randomised(False)
     plain.load_state_dict(res.state_dict(), strict=True)
     with torch.no_grad():
-        a, b = res(**inp), plain(**inp)
+        a, b = predict(res, **inp), predict(plain, **inp)
     assert not torch.equal(a[:, :C], inp["x_cond"][:, -1])  # the network part is not zero here
     torch.testing.assert_close(a[:, :C], b[:, :C] + inp["x_cond"][:, -1], atol=0, rtol=0)
     assert torch.equal(a[:, C:], b[:, C:])
@@ -70,36 +71,24 @@ def test_last_frame_with_x_cond_replaces_the_residual_base():
     plain.load_state_dict(res.state_dict(), strict=True)
     base = torch.rand(2, C, S, S, generator=torch.Generator().manual_seed(8))
     with torch.no_grad():
-        a, b = res(**inp, last_frame=base), plain(**inp)
+        a, b = predict(res, **inp, last_frame=base), predict(plain, **inp)
     torch.testing.assert_close(a, b + base, atol=0, rtol=0)
 
 
-def test_cached_context_with_last_frame_equals_uncached():
-    model, inp = randomised(), inputs()
-    with torch.no_grad():
-        ref = model(**inp)
-        tokens = model.embed_context(inp["x_cond"])
-        cached = model(inp["x"], inp["t"], inp["y"], rel_t=inp["rel_t"], context_tokens=tokens,
-                       last_frame=inp["x_cond"][:, -1])
-        # batch-1 context and last frame broadcast over candidates
-        many = model(inp["x"][:1].expand(3, -1, -1, -1), inp["t"][:1].expand(3), inp["y"][:1].expand(3, -1),
-                     rel_t=inp["rel_t"][:1].expand(3), context_tokens=tokens[:1], last_frame=inp["x_cond"][:1, -1])
-    assert torch.equal(cached, ref)
-    torch.testing.assert_close(many, ref[:1].expand(3, -1, -1, -1), atol=1e-6, rtol=1e-6)
+def test_conditioning_holds_the_residual_base():
+    model, inp = fresh(), inputs()
+    cond = model.condition(inp["x_cond"], inp["y"], inp["rel_t"])
+    assert torch.equal(cond.last_frame, inp["x_cond"][:, -1])  # by default the last context frame
+    assert fresh(x0_residual=False).condition(inp["x_cond"], inp["y"], inp["rel_t"]).last_frame is None
 
 
 def test_last_frame_errors():
     model, inp = fresh(), inputs()
-    tokens = model.embed_context(inp["x_cond"])
-    common = dict(rel_t=inp["rel_t"], context_tokens=tokens)
-    with pytest.raises(ValueError, match="needs last_frame"):
-        model(inp["x"], inp["t"], inp["y"], **common)
-    with pytest.raises(ValueError, match="last_frame of shape"):
-        model(inp["x"], inp["t"], inp["y"], **common, last_frame=inp["x_cond"][:, -1, :1])
-    with pytest.raises(ValueError, match="last_frame of shape"):
-        model(**inp, last_frame=inp["x_cond"][:, -1, :1])
+    with pytest.raises(ValueError, match=r"last_frame \(the frame the x0 residual is added to\) must have shape "
+                                         r"\(2, 3, 8, 8\), got shape \(2, 1, 8, 8\)"):
+        model.condition(inp["x_cond"], inp["y"], inp["rel_t"], last_frame=inp["x_cond"][:, -1, :1])
     with pytest.raises(ValueError, match="x0_residual=False"):
-        fresh(x0_residual=False)(inp["x"], inp["t"], inp["y"], **common, last_frame=inp["x_cond"][:, -1])
+        fresh(x0_residual=False).condition(inp["x_cond"], inp["y"], inp["rel_t"], last_frame=inp["x_cond"][:, -1])
 
 
 def test_state_dict_is_the_plain_models_and_nwm_default_is_off():
@@ -125,7 +114,7 @@ def test_save_load_round_trips_the_flag(tmp_path):
     loaded, config = load_model(tmp_path / "m")
     assert config.x0_residual is True and loaded.x0_residual is True
     with torch.no_grad():
-        assert torch.equal(loaded.eval()(**inp), model(**inp))
+        assert torch.equal(predict(loaded.eval(), **inp), predict(model, **inp))
     # a model directory written before the option existed loads as a plain model
     del raw["kwargs"]["x0_residual"]
     (tmp_path / "m" / "config.json").write_text(json.dumps(raw))
@@ -173,16 +162,19 @@ def test_ar_forcing_trains_a_residual_model(source):
     assert all(p.grad is not None for p in model.parameters())
 
 
-class ForwardSpy(torch.nn.Module):
-    """Wraps a CDiT (`.module`, DDP-style) and records the context arguments of every call."""
+class ConditionSpy(torch.nn.Module):
+    """Wraps a CDiT (`.module`, DDP-style) and records the context arguments of every conditioning built."""
 
     def __init__(self, model):
         super().__init__()
         self.module, self.calls = model, []
 
-    def forward(self, x, t, **kwargs):
-        self.calls.append({k: kwargs.get(k) for k in ("x_cond", "context_noise_level", "last_frame")})
-        return self.module(x, t, **kwargs)
+    def condition(self, x_cond, y, rel_t, **kwargs):
+        self.calls.append({"x_cond": x_cond, **{k: kwargs.get(k) for k in ("context_noise_level", "last_frame")}})
+        return self.module.condition(x_cond, y, rel_t, **kwargs)
+
+    def forward(self, x, t, cond):
+        return self.module(x, t, cond)
 
 
 def test_ar_forcing_with_context_noise_adds_x0_to_the_clean_fed_back_frame():
@@ -190,7 +182,7 @@ def test_ar_forcing_with_context_noise_adds_x0_to_the_clean_fed_back_frame():
     before that noise, so the augmentation conditions the model but never lands in its output."""
     model = CDiT_models["CDiT-N/2"](input_size=S, context_size=K, in_channels=C, learn_sigma=False, x0_residual=True,
                                     context_noise_embed=True, generator=torch.Generator().manual_seed(0))
-    spy = ForwardSpy(model.train())
+    spy = ConditionSpy(model.train())
     g = torch.Generator().manual_seed(3)
     batch = {"x_cond": torch.rand(2, K, C, S, S, generator=g) * 2 - 1,
              "x_target": torch.rand(2, 3, C, S, S, generator=g) * 2 - 1,
@@ -225,17 +217,6 @@ def test_rollout_with_context_noise_adds_x0_to_the_clean_generated_frame():
 
 
 # ------------------------------------------------------------------------------------- rollout
-class HideContextAPI(torch.nn.Module):
-    """Wraps a model without exposing embed_context: the rollout then passes x_cond (no cache)."""
-
-    def __init__(self, model):
-        super().__init__()
-        self.inner = model
-
-    def forward(self, x, t, y, x_cond, rel_t):
-        return self.inner(x, t, y, x_cond, rel_t)
-
-
 class DDPLike(torch.nn.Module):
     """A `.module` wrapper (DDP-style) that forwards any kwargs."""
 
@@ -278,16 +259,22 @@ def test_clip_denoised_acts_on_the_residual_prediction():
     assert torch.equal(clipped[:, 0], x_cond[:, -1].clamp(-1, 1)) and not torch.equal(clipped, plain)
 
 
-def test_cached_rollout_of_a_trained_residual_model_equals_uncached():
+def test_rollout_of_a_trained_residual_model_is_its_sampling_chain():
+    """One conditioning per frame (the rollout's) gives the chain run with one built at every step."""
+    from arforcing.diffusion import randn_like
+
     model = randomised(learn_sigma=False)
     x_cond, actions = _rollout_inputs()
     diffusion = create_diffusion("", parameterization="x0", learn_sigma=False)
-    kw = dict(steps=5, clip_denoised=True, generator=torch.Generator().manual_seed(0))
-    cached = rollout(model, diffusion, x_cond, actions, 1 / 128, **kw)
-    kw["generator"] = torch.Generator().manual_seed(0)
-    uncached = rollout(HideContextAPI(model), diffusion, x_cond, actions, 1 / 128, **kw)
-    assert not torch.equal(cached[:, 0], x_cond[:, -1])
-    torch.testing.assert_close(cached, uncached, atol=1e-5, rtol=1e-5)
+    frames = rollout(model, diffusion, x_cond, actions[:, :1], 1 / 128, steps=5, clip_denoised=True,
+                     generator=torch.Generator().manual_seed(0))
+    rel_t = torch.full((2,), 1 / 128)
+    noise = randn_like(torch.empty(2, C, S, S), torch.Generator().manual_seed(0))
+    chain = diffusion.respaced(5)
+    each_step = chain.ddim_sample_loop(lambda x, t: predict(model, x, t, actions[:, 0], x_cond, rel_t), noise.shape,
+                                       noise=noise, clip_denoised=True)
+    assert not torch.equal(frames[:, 0], x_cond[:, -1])
+    assert torch.equal(frames[:, 0], each_step)
 
 
 # ------------------------------------------------------------------------------------- evaluation / planning

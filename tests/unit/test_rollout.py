@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import pytest
 import torch
 import torch.nn as nn
@@ -14,48 +16,45 @@ K, C, S = 2, 4, 8  # context frames, latent channels, latent size
 
 
 class OldestPlusAction(nn.Module):
-    """x0-predicting stand-in with the CDiT forward signature: x̂0 = oldest context frame + y_x + rel_t.
+    """x0-predicting stand-in with the CDiT calling convention: x̂0 = oldest context frame + y_x + rel_t.
 
     Under DDIM (eta 0) with x0 prediction the final sample is exactly x̂0, so a rollout must give
-    a sequence that can be written down by hand. No context-caching API.
+    a sequence that can be written down by hand. `condition` returns its inputs and records the
+    context and levels it was given.
     """
 
     def __init__(self):
         super().__init__()
-        self.embed_calls = 0
         self.forward_calls = 0
         self.t_seen: list[torch.Tensor] = []
+        self.contexts: list[torch.Tensor] = []
+        self.levels: list[torch.Tensor | None] = []
 
-    def predict(self, oldest, y, rel_t):
-        x0 = oldest + (y[:, 0] + rel_t).view(-1, 1, 1, 1)
+    def condition(self, x_cond, y, rel_t, *, context_noise_level=None, last_frame=None):
+        self.contexts.append(x_cond.clone())
+        self.levels.append(None if context_noise_level is None else context_noise_level.clone())
+        return SimpleNamespace(oldest=x_cond[:, 0], y=y, rel_t=rel_t)
+
+    def forward(self, x, t, cond):
+        self.forward_calls += 1
+        self.t_seen.append(t.clone())
+        x0 = cond.oldest + (cond.y[:, 0] + cond.rel_t).view(-1, 1, 1, 1)
         return torch.cat([x0, torch.zeros_like(x0)], dim=1)  # learn_sigma: variance values 0
 
-    def forward(self, x, t, y, x_cond, rel_t):
-        self.forward_calls += 1
-        self.t_seen.append(t.clone())
-        return self.predict(x_cond[:, 0], y, rel_t)
 
+class PerStepCondition(nn.Module):
+    """Wraps a CDiT and rebuilds its conditioning at every denoising step instead of once per frame."""
 
-class WithContextAPI(OldestPlusAction):
-    """Offers the CDiT context API: `embed_context` (counted) and `forward(..., context_tokens=)`."""
+    def __init__(self, model):
+        super().__init__()
+        self.model = model
 
-    def embed_context(self, x_cond):
-        self.embed_calls += 1
-        return x_cond.flatten(1, 2)  # (B, K*C, H, W) stands in for tokens
+    def condition(self, *args, **kwargs):
+        return args, kwargs
 
-    def forward(self, x, t, y, x_cond=None, rel_t=None, *, context_tokens=None):
-        self.forward_calls += 1
-        self.t_seen.append(t.clone())
-        oldest = x_cond[:, 0] if context_tokens is None else context_tokens[:, :C]
-        return self.predict(oldest, y, rel_t)
-
-
-class EmbedButNoTokens(OldestPlusAction):
-    """Has an `embed_context` but its forward takes no context_tokens: the engine must not use it."""
-
-    def embed_context(self, x_cond):
-        self.embed_calls += 1
-        return x_cond
+    def forward(self, x, t, cond):
+        args, kwargs = cond
+        return self.model(x, t, self.model.condition(*args, **kwargs))
 
 
 class ScaleTokenizer:
@@ -106,25 +105,23 @@ def inputs(b=2, n=3, seed=0):
     return x_cond, actions
 
 
-@pytest.mark.parametrize("cls", [WithContextAPI, OldestPlusAction, EmbedButNoTokens])
-def test_context_shift_semantics(x0_diffusion, cls):
-    model = cls()
+def test_context_shift_semantics(x0_diffusion):
+    model = OldestPlusAction()
     x_cond, actions = inputs(b=2, n=4)
     rel = torch.tensor([1.0, 2.0, 3.0, 4.0]) / 128
     got = rollout(model, x0_diffusion, x_cond, actions, rel, sampler="ddim", steps=10)
     want = expected_oldest_plus(x_cond, actions, rel.expand(2, 4))
     assert got.shape == (2, 4, C, S, S)
     assert torch.allclose(got, want, atol=1e-6), (got - want).abs().max()
-    # 4 frames x 10 denoising steps, context embedded once per frame when the model offers it.
-    assert model.forward_calls == 40
-    assert model.embed_calls == (4 if cls is WithContextAPI else 0)
+    # 4 frames x 10 denoising steps, the conditioning built once per frame
+    assert model.forward_calls == 40 and len(model.contexts) == 4
     # The model sees the ORIGINAL timesteps of the 10-step chain, highest first.
     assert model.t_seen[0].tolist() == [999, 999] and model.t_seen[9].tolist() == [0, 0]
     assert sorted({int(t[0]) for t in model.t_seen[:10]}) == sampling_chain(x0_diffusion, 10).timestep_map.tolist()
 
 
 def test_pixel_roundtrip_context_update(x0_diffusion):
-    model = WithContextAPI()
+    model = OldestPlusAction()
     x_cond, actions = inputs(b=2, n=4, seed=3)
     actions = actions * 1.5  # push frames beyond +-0.5 so the clamp in the round trip matters
     rel = torch.full((2, 4), 1 / 128)
@@ -176,13 +173,12 @@ def test_batch_invariance_with_per_sample_generators(cdit, x0_diffusion):
     assert torch.allclose(alone, batch[1:2], atol=1e-5), (alone - batch[1:2]).abs().max()
 
 
-def test_context_api_matches_plain_forward(cdit, x0_diffusion):
-    """Precomputed context tokens give the same rollout as passing x_cond every step."""
-    plain = lambda x, t, y, x_cond, rel_t: cdit(x, t, y, x_cond, rel_t)  # noqa: E731 - hides embed_context
+def test_one_conditioning_per_frame_gives_the_rollout_of_one_per_step(cdit, x0_diffusion):
     x_cond, actions = inputs(b=2, n=2, seed=7)
     a = rollout(cdit, x0_diffusion, x_cond, actions, 1 / 128, steps=6, generator=torch.Generator().manual_seed(0))
-    b = rollout(plain, x0_diffusion, x_cond, actions, 1 / 128, steps=6, generator=torch.Generator().manual_seed(0))
-    assert torch.allclose(a, b, atol=1e-5)
+    b = rollout(PerStepCondition(cdit), x0_diffusion, x_cond, actions, 1 / 128, steps=6,
+                generator=torch.Generator().manual_seed(0))
+    assert torch.equal(a, b)
 
 
 def test_candidates(cdit, x0_diffusion):
@@ -233,43 +229,29 @@ def test_bad_inputs(x0_diffusion):
         predict_time(model, x0_diffusion, x_cond[:, 0], actions[:, 0], 0.0)
 
 
-class LevelRecorder(OldestPlusAction):
-    """Takes `context_noise_level` like a context-noise CDiT and records what each call was told."""
-
-    def __init__(self):
-        super().__init__()
-        self.levels: list[torch.Tensor] = []
-        self.contexts: list[torch.Tensor] = []
-
-    def forward(self, x, t, y, x_cond, rel_t, context_noise_level=None):
-        self.levels.append(context_noise_level.clone())
-        self.contexts.append(x_cond.clone())
-        return super().forward(x, t, y, x_cond, rel_t)
-
-
 def test_context_noise_rollout_labels_generated_frames_with_their_trained_level(x0_diffusion):
     """Ground-truth frames are labelled 0; every generated frame enters noised to noise_t and labelled so,
     exactly as AR Forcing's training pushes it (arforcing.context.ContextUpdate)."""
     from arforcing.context import ContextWindow
 
-    model = LevelRecorder()
+    model = OldestPlusAction()
     x_cond, actions = inputs(b=2, n=3, seed=4)
     rel = torch.full((2, 3), 1 / 128)
     gen = torch.Generator().manual_seed(9)
     rollout(model, x0_diffusion, x_cond, actions, rel, steps=2, update=ContextUpdate(noise_t=50), generator=gen)
-    per_frame = model.levels[::2]  # 2 denoising steps per frame
-    assert [lv.tolist() for lv in per_frame] == [[[0, 0]] * 2, [[0, 50]] * 2, [[50, 50]] * 2]
+    assert [lv.tolist() for lv in model.levels] == [[[0, 0]] * 2, [[0, 50]] * 2, [[50, 50]] * 2]  # per frame
     # the pushed frame is q(x_hat, 50): reproduce the window update with the same generator draws
     first = model.contexts[0]
     gen2 = torch.Generator().manual_seed(9)
     chain = sampling_chain(x0_diffusion, 2)
     noise = torch.randn((2, C, S, S), generator=gen2)
-    frame = chain.ddim_sample_loop(OldestPlusAction(), (2, C, S, S), noise=noise, model_kwargs={
-        "y": actions[:, 0], "x_cond": first, "rel_t": rel[:, 0]})
+    fresh = OldestPlusAction()
+    frame = chain.ddim_sample_loop(fresh, (2, C, S, S), noise=noise,
+                                   model_kwargs={"cond": fresh.condition(first, actions[:, 0], rel[:, 0])})
     window = ContextWindow.ground_truth(first, noise_levels=True)
     new, level, clean = ContextUpdate(noise_t=50).apply(frame, diffusion=x0_diffusion, generator=gen2)
     window = window.push(new, level, clean)
-    assert torch.allclose(model.contexts[2], window.frames, atol=1e-6)
+    assert torch.allclose(model.contexts[1], window.frames, atol=1e-6)
     assert not torch.allclose(window.frames[:, -1], frame, atol=1e-3)  # it really was noised
     assert torch.equal(window.residual_frame, frame)  # what an x0-residual model adds its output to
     with pytest.raises(ValueError, match="context noise level -1"):

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import torch
 
 from arforcing.config import ConfigError, ObjectiveConfig
-from arforcing.context import ContextUpdate, ContextWindow, predicts_residual
+from arforcing.context import ContextUpdate, ContextWindow
 from arforcing.training.objectives.base import (
     ForwardCount, Objective, StepContext, checked_chain, loss_terms, register_objective,
 )
@@ -76,8 +76,6 @@ class ARForcingConfig(ObjectiveConfig):
 class ARForcingObjective(Objective):
     name = "ar_forcing"
     Config = ARForcingConfig
-    # the CDiT forward argument carrying the per-context-frame noise levels (B, K)
-    context_noise_kwarg = "context_noise_level"
 
     @classmethod
     def build_samples(cls, cfg, source, spec, names, common):
@@ -116,7 +114,6 @@ class ARForcingObjective(Objective):
             raise ValueError(f"ar_forcing: L = {L} but the batch holds {x_target.shape[1]} target frames")
         noisy_context = self.cfg.context_noise_max_t > 0
         window = ContextWindow.ground_truth(x_cond, noise_levels=noisy_context)
-        residual = predicts_residual(model)  # adds x0 to the last frame before its context noise
         update = ContextUpdate(pixel_roundtrip=self.cfg.pixel_roundtrip)
         if self.cfg.pixel_roundtrip and ctx.tokenizer is None:
             raise ValueError("objective.pixel_roundtrip needs a tokenizer (data.tokenizer)")
@@ -124,12 +121,12 @@ class ARForcingObjective(Objective):
         metrics = {}
         for i in range(L):
             x0 = x_target[:, i]
-            kwargs = {"y": batch["y"][:, i], "rel_t": batch["rel_t"][:, i],
-                      **window.model_kwargs(self.context_noise_kwarg, residual=residual)}
             t = ctx.randint(diffusion.num_timesteps, B)
             noise = ctx.randn(x0.shape)
             with ctx.micro_step(final=i == L - 1):
                 with ctx.autocast():
+                    # built once: the training forward and the context frame's sampler share it
+                    kwargs = {"cond": window.condition(model, batch["y"][:, i], batch["rel_t"][:, i])}
                     out = diffusion.training_losses(model, x0, t, model_kwargs=kwargs, noise=noise)
                     terms = loss_terms(out)
                 ctx.backward(terms["loss"] / L)

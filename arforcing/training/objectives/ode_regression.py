@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import torch
 
 from arforcing.config import ConfigError, ObjectiveConfig
+from arforcing.context import condition
 from arforcing.training.objectives.base import (
     ForwardCount, Objective, StepContext, checked_chain, copy_with_weights, refuse_fsdp, register_objective,
 )
@@ -107,15 +108,15 @@ class ODERegressionObjective(Objective):
         x_cond, x_target = batch["x_cond"], batch["x_target"]
         B, G = x_target.shape[:2]
         N = B * G
-        kwargs = {"y": batch["y"].flatten(0, 1), "x_cond": x_cond.repeat_interleave(G, dim=0),
-                  "rel_t": batch["rel_t"].flatten(0, 1)}
+        inputs = (x_cond.repeat_interleave(G, dim=0), batch["y"].flatten(0, 1), batch["rel_t"].flatten(0, 1))
         noise = ctx.randn(x_target.flatten(0, 1).shape)
-        points, end = self.trajectory(diffusion, noise, kwargs)
+        points, end = self.trajectory(diffusion, noise, {"cond": condition(self.teacher, *inputs)})
         timesteps = torch.tensor(chain_timesteps(diffusion.num_timesteps, self.cfg.sampler_chain), device=noise.device)
         k = ctx.randint(len(timesteps), N)
         x_k, t_k = points[k, torch.arange(N, device=noise.device)], timesteps[k]
         with ctx.micro_step(final=True):
             with ctx.autocast():
+                kwargs = {"cond": condition(model, *inputs)}
                 pred = diffusion.p_mean_variance(model, x_k, t_k, clip_denoised=False, model_kwargs=kwargs)["pred_xstart"]
             per_target = ((pred.float() - end.float()) ** 2).flatten(1).mean(1)
             loss = per_target.mean()

@@ -7,10 +7,10 @@ teacher forcing; with NWM's 4 goals at offsets over a wide window it is NWM's sc
 
 from __future__ import annotations
 
-
 import torch
 
 from arforcing.config import ParallelConfig
+from arforcing.context import condition
 from arforcing.training.objectives.base import ForwardCount, Objective, loss_terms, register_objective
 
 
@@ -39,16 +39,14 @@ class ParallelObjective(Objective):
         x_cond, x_target = batch["x_cond"], batch["x_target"]
         B, G = x_target.shape[:2]
         x0 = x_target.flatten(0, 1)  # (B*G, C, H, W)
-        kwargs = {
-            "y": batch["y"].flatten(0, 1),
-            "x_cond": x_cond.repeat_interleave(G, dim=0),  # item b's context for each of its targets
-            "rel_t": batch["rel_t"].flatten(0, 1),
-        }
         t = ctx.randint(diffusion.num_timesteps, B * G)
         noise = ctx.randn(x0.shape)
         with ctx.micro_step(final=True):
             with ctx.autocast():
-                out = diffusion.training_losses(model, x0, t, model_kwargs=kwargs, noise=noise)
+                # item b's context for each of its G targets
+                cond = condition(model, x_cond.repeat_interleave(G, dim=0), batch["y"].flatten(0, 1),
+                                 batch["rel_t"].flatten(0, 1))
+                out = diffusion.training_losses(model, x0, t, model_kwargs={"cond": cond}, noise=noise)
                 terms = loss_terms(out)
             ctx.backward(terms["loss"])
         metrics = {k: v.detach().float() for k, v in terms.items()}

@@ -30,6 +30,7 @@ ground-truth targets are not used (DMD needs no data beyond the conditions).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import partial
 
 import torch
 import torch.distributed as dist
@@ -157,19 +158,20 @@ class SelfForcingObjective(Objective):
         window = ContextWindow.ground_truth(x_cond)
         sums: dict[str, torch.Tensor] = {}
         for i in range(L):
-            kwargs = {"y": batch["y"][:, i], "rel_t": batch["rel_t"][:, i], **window.model_kwargs()}
+            # each network conditions on the same frame through its own embedders
+            frame = partial(_kwargs, window, batch["y"][:, i], batch["rel_t"][:, i])
             noise = ctx.randn((B, *x_cond.shape[2:]))
             with ctx.micro_step(final=i == L - 1):
                 with ctx.autocast(), torch.set_grad_enabled(train_g):
-                    x = renoise_sample_loop(chain, model, noise, model_kwargs=kwargs, generator=ctx.generator,
+                    x = renoise_sample_loop(chain, model, noise, model_kwargs=frame(model), generator=ctx.generator,
                                             stop=exit_step, grad_at_stop=train_g).float()
                 if train_g:
-                    loss, summaries = self._dmd(diffusion, x, kwargs, ctx)
+                    loss, summaries = self._dmd(diffusion, x, frame, ctx)
                     ctx.backward(loss / L)
                     _accumulate(sums, summaries)
             if "x_target" in batch:
                 ctx.add_visual("target", batch["x_target"][:, i])
-            _accumulate(sums, self._critic_backward(diffusion, x.detach(), kwargs, ctx, L))
+            _accumulate(sums, self._critic_backward(diffusion, x.detach(), frame, ctx, L))
             window = window.push(x.detach())  # stop-gradient: the next frame sees a fixed observation
             del x
         metrics = {k: v / L for k, v in sums.items()}
@@ -185,14 +187,15 @@ class SelfForcingObjective(Objective):
                        frames=torch.tensor(float(B * L)), samples=torch.tensor(float(B)))
         return metrics
 
-    def _dmd(self, diffusion, x, kwargs, ctx) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    def _dmd(self, diffusion, x, frame, ctx) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """(the DMD loss of frame x (B,C,H,W), with its graph into G; detached summaries)."""
         B = x.shape[0]
         t = ctx.randint(self.cfg.score_t_max + 1, B, low=self.cfg.score_t_min)
         with torch.no_grad():  # fp32, outside autocast: at t ~ 980 x̂0 carries ~130x the eps error
             x_t = diffusion.q_sample(x.detach(), t, noise=ctx.randn(x.shape))
-            real = diffusion.p_mean_variance(self.teacher, x_t, t, model_kwargs=kwargs)["pred_xstart"].float()
-            fake = diffusion.p_mean_variance(self.critic, x_t, t, model_kwargs=kwargs)["pred_xstart"].float()
+            real = diffusion.p_mean_variance(self.teacher, x_t, t, model_kwargs=frame(self.teacher))["pred_xstart"]
+            fake = diffusion.p_mean_variance(self.critic, x_t, t, model_kwargs=frame(self.critic))["pred_xstart"]
+            real, fake = real.float(), fake.float()
             grad, normaliser = dmd_gradient(x, real, fake)
         loss = dmd_loss(x, grad)
         xd = x.detach()
@@ -211,13 +214,13 @@ class SelfForcingObjective(Objective):
             "x0_fake_vs_gen": (fake - xd).abs().mean(), "x0_fake_vs_real": (fake - real).abs().mean(),
         }
 
-    def _critic_backward(self, diffusion, x, kwargs, ctx, L) -> dict[str, torch.Tensor]:
+    def _critic_backward(self, diffusion, x, frame, ctx, L) -> dict[str, torch.Tensor]:
         """The critic's diffusion loss on the detached frame x, backpropagated into F (1/L of the mean)."""
         B = x.shape[0]
         t = ctx.randint(self.cfg.score_t_max + 1, B, low=self.cfg.score_t_min)
         noise = ctx.randn(x.shape)
         with ctx.autocast():
-            out = diffusion.training_losses(self.critic, x, t, model_kwargs=kwargs, noise=noise)
+            out = diffusion.training_losses(self.critic, x, t, model_kwargs=frame(self.critic), noise=noise)
             terms = loss_terms(out)
         ctx.backward(terms["loss"] / L)
         return {f"critic_{k}": v.detach().float() for k, v in terms.items()}
@@ -266,6 +269,11 @@ class SelfForcingObjective(Objective):
         groups = self.critic_optimizer.state_dict()["param_groups"]
         self.critic_optimizer.load_state_dict({"state": entries, "param_groups": groups})
         self.phase = int(state["phase"])
+
+
+def _kwargs(window: ContextWindow, y: torch.Tensor, rel_t: torch.Tensor, net) -> dict:
+    """The diffusion's model_kwargs for `net` predicting the frame after `window` under action y."""
+    return {"cond": window.condition(net, y, rel_t)}
 
 
 def _accumulate(sums: dict[str, torch.Tensor], terms: dict[str, torch.Tensor]) -> None:
