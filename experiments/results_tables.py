@@ -27,6 +27,8 @@ def _mode(summary: dict) -> str:
 
 
 def _signed(e: dict, d: int) -> str:
+    if e.get("ci_low") is None:
+        return f"{e['mean']:+.{d}f} (no CI)"
     cell = f"{e['mean']:+.{d}f} [{e['ci_low']:+.{d}f}, {e['ci_high']:+.{d}f}]"
     return f"**{e['mean']:+.{d}f}** [{e['ci_low']:+.{d}f}, {e['ci_high']:+.{d}f}]" if e.get("excludes_zero") else cell
 
