@@ -47,3 +47,17 @@ def smoke_world(tmp_path_factory):
     generate(GenerateConfig(out=root, preset="smoke", envs=("world_office",), trajectories=3, frames=40, size=24,
                             progress=False))
     return root
+
+
+@pytest.fixture(scope="module")
+def policies(tmp_path_factory):
+    """Untrained tiny GNM and NoMaD checkpoints predicting the 8 steps of the 2 s horizon: {kind: directory}."""
+    from arforcing.policies import build_policy, get_policy_config
+    from arforcing.policies.checkpoint import save_policy
+
+    root = tmp_path_factory.mktemp("policies")
+    out = {}
+    for kind in ("gnm", "nomad"):
+        config = get_policy_config(f"{kind}-tiny", len_traj_pred=8)
+        out[kind] = save_policy(root / kind, build_policy(config, seed=1), config)
+    return out

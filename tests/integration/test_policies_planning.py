@@ -20,16 +20,6 @@ from arforcing.policies.checkpoint import save_policy
 DATASET = "world_office"
 
 
-@pytest.fixture(scope="module")
-def policies(tmp_path_factory):
-    """Untrained tiny policies predicting the 8 steps of the 2 s horizon."""
-    root = tmp_path_factory.mktemp("policies")
-    out = {}
-    for kind in ("gnm", "nomad"):
-        config = get_policy_config(f"{kind}-tiny", len_traj_pred=8)
-        out[kind] = save_policy(root / kind, build_policy(config, seed=1), config)
-    return out
-
 
 class _ZeroTokenizer:
     """Every frame encodes to zeros: the goal latent is 0 and the latent cost is |prediction|^2."""

@@ -107,19 +107,6 @@ def test_file_proposals_read_the_row_of_each_observation():
         props.propose(PlanningInput([Observation([], [])], 4, torch.Generator()), 2)
 
 
-@pytest.fixture(scope="module")
-def policies(tmp_path_factory):
-    from arforcing.policies import build_policy, get_policy_config
-    from arforcing.policies.checkpoint import save_policy
-
-    root = tmp_path_factory.mktemp("policies")
-    out = {}
-    for kind in ("gnm", "nomad"):
-        config = get_policy_config(f"{kind}-tiny", len_traj_pred=8)
-        out[kind] = save_policy(root / kind, build_policy(config, seed=1), config)
-    return out
-
-
 def test_policy_planner_plans_alone_and_proposes(policies):
     from arforcing.evaluation.policy_planning import PolicyPlanner
 
