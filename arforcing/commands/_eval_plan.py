@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import math
 import shlex
-from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 

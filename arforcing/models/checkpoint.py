@@ -285,12 +285,6 @@ def cdit_config(artifact: Artifact) -> CDiTConfig:
     return CDiTConfig.from_dict(artifact.meta.get("kwargs"), source=f"{artifact.manifest} 'kwargs'")
 
 
-def read_model_config(path: str | Path) -> tuple[CDiTConfig, dict]:
-    """`(config, raw config.json dict)` of a model directory, a run or a hub repository, validated."""
-    artifact = resolve(path, "cdit")
-    return cdit_config(artifact), artifact.meta
-
-
 def load_weights(config: CDiTConfig, file: Path, device: str | torch.device = "cpu",
                  model_class: type[CDiT] = CDiT) -> tuple[CDiT, str]:
     """A CDiT of `config` holding the weights of `file`, checked against its recorded digest first; and
