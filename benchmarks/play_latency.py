@@ -86,7 +86,12 @@ def time_browser(url: str, n: int, chromium: str, screenshot: str | None = None,
             ms = pg.evaluate("() => window.__lat")
             if i >= 3:
                 out.append(float(ms))
-        if screenshot:  # the page after the timed keys and one plan to a goal frame (docs/play.png)
+        if screenshot:  # docs/play.png: from a fresh start, 1 s of driving (forward, a left turn), then a plan
+            pg.click("#btn-reset")
+            pg.wait_for_function("document.getElementById('steps').textContent === '0'")
+            for k, key in enumerate(("ArrowUp", "ArrowLeft", "ArrowLeft", "ArrowUp"), start=1):
+                pg.keyboard.press(key)
+                pg.wait_for_function(f"document.getElementById('steps').textContent === '{k}'")
             pg.fill("#goal-frame", str(goal))
             pg.click("#btn-plan")
             pg.wait_for_function("document.querySelectorAll('#plan-frames img').length > 0", timeout=60000)
@@ -133,7 +138,7 @@ def main() -> int:
     try:
         result["http"] = summary(time_http(srv.url, args.steps, traj, frame))
         if args.browser:
-            goal = min(frame + 2 * args.steps, session.trajs[traj].n_frames - 1)
+            goal = min(frame + 12, session.trajs[traj].n_frames - 1)  # 8 steps past the 4 the screenshot drives
             result["browser"] = summary(time_browser(srv.url, args.steps, args.chromium, args.screenshot, goal))
     finally:
         srv.stop()
