@@ -1,4 +1,4 @@
-"""`arforcing demo --out DIR [--profile quick|full|variants|mini|FILE.yaml] [--seeds N] [--set key=value ...]`.
+"""`arforcing demo --out DIR [--profile NAME|FILE.yaml] [--seeds N] [--set key=value ...]`.
 
 Runs the whole experiment on the embedded world (see arforcing/demo/pipeline.py); re-running the
 same command skips the finished stages and resumes an interrupted one. A profile is a YAML file:
@@ -12,7 +12,7 @@ import json
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from arforcing.demo.profiles import PROFILE_DIR, load_profile, profile_names
+    from arforcing.demo.profile_files import PROFILE_DIR, load_profile, profile_names
 
     names = profile_names()
     p = subparsers.add_parser(

@@ -3,7 +3,8 @@
     from arforcing.demo import get_profile, run_demo
     summary = run_demo("runs/demo", get_profile("quick"))
 
-See pipeline.py (stages and the run directory), profiles.py (sizes and budgets), summary.py
+See pipeline.py (stages and the run directory), profiles.py (sizes and budgets; profile_files.py reads
+them), summary.py
 (the statistics in summary.json).
 """
 
@@ -11,8 +12,8 @@ import importlib
 
 # Exported name -> submodule, imported on first use (PEP 562 module __getattr__): `arforcing --help`
 # reads only the profiles and must not import the pipeline (torch, torchvision).
-_EXPORTS = {"PROFILES": "profiles", "Demo": "pipeline", "DemoProfile": "profiles", "format_summary": "table",
-            "get_profile": "profiles", "run_demo": "pipeline"}
+_EXPORTS = {"PROFILES": "profile_files", "Demo": "pipeline", "DemoProfile": "profiles", "format_summary": "table",
+            "get_profile": "profile_files", "run_demo": "pipeline"}
 
 __all__ = ["PROFILES", "Demo", "DemoProfile", "format_summary", "get_profile", "run_demo"]
 

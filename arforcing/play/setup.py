@@ -30,7 +30,7 @@ class PlaySettings:
     @classmethod
     def from_profile(cls, name: str = "quick", **overrides) -> "PlaySettings":
         """The sampler, chain, clipping, rollout rate and planning budget a demo profile evaluates with."""
-        from arforcing.demo.profiles import get_profile
+        from arforcing.demo.profile_files import get_profile
 
         e = get_profile(name).eval
         cem = CEMConfig(candidates=e.plan_candidates, elites=e.plan_elites, repeats=e.plan_repeats,

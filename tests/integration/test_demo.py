@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from arforcing.config import ConfigError
-from arforcing.demo.profiles import get_profile
+from arforcing.demo.profile_files import get_profile
 from arforcing.demo.stages import StagePlan, StageRunner
 from arforcing.demo.summary import EvalRun, build_summary
 from arforcing.evaluation.stats import hierarchical_bootstrap

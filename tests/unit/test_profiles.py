@@ -12,7 +12,8 @@ from pathlib import Path
 import pytest
 
 from arforcing.config import ConfigError
-from arforcing.demo.profiles import PROFILE_DIR, get_profile, load_profile, profile_dict, profile_names
+from arforcing.demo.profile_files import PROFILE_DIR, get_profile, load_profile, profile_names
+from arforcing.demo.profiles import profile_dict
 
 FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "demo_profiles.json"
 UPDATE = f"{sys.executable} tests/unit/test_profiles.py --update"
