@@ -33,13 +33,12 @@ import torch
 
 from arforcing.demo import training as tr
 from arforcing.demo.evaluate import EvalTarget, build_suite, evaluate_run, plan_cost_name
-from arforcing.demo.profiles import DemoProfile, pinned_dict, profile_dict, section_digest
+from arforcing.demo.profiles import DemoProfile, profile_dict
+from arforcing.demo.run_dir import check_run_dir
 from arforcing.demo.stages import StagePlan, StageRunner
 from arforcing.demo.summary import TRAIN_GROUP, EvalRun, build_summary
 from arforcing.utils.io import atomic_write_json
-from arforcing.utils.resume import differing_fields
 
-RUN_FORMAT = "arforcing.demo.run/1"
 
 
 def _log(msg: str) -> None:
@@ -52,47 +51,6 @@ def environments(p: DemoProfile) -> tuple[list[str], list[str]]:
 
     names = list(p.world.envs or get_preset(p.world.preset).envs)
     return [n for n in names if not get_env(n).heldout], [n for n in names if get_env(n).heldout]
-
-
-# profile fields that change no finished stage: left out of the pin, so a run dir resumes (or is extended)
-# with other values of them: more seeds extend a run; contrasts change only the summary (an input of its
-# stage); a sampler variant adds evaluations; the file's name, description and budgets change nothing
-UNPINNED = ("name", "seeds", "budget_s", "description", "contrasts", "sampler_variants")
-
-
-def _check_run_dir(out: Path, p: DemoProfile) -> None:
-    """DIR/demo.json pins the profile: resuming with another one would mix incompatible results. Arms added
-    after the pinned ones extend the run (their stages are new), and the pin then holds them."""
-    path = out / "demo.json"
-    pinned = {k: v for k, v in pinned_dict(p).items() if k not in UNPINNED}
-    wanted = {"format": RUN_FORMAT, "profile": pinned, "digest": section_digest(pinned)}
-    if not path.is_file():
-        atomic_write_json(path, wanted)
-        return
-    try:
-        old = json.loads(path.read_text())
-        old_profile = {k: v for k, v in old["profile"].items() if k not in UNPINNED}
-    except (ValueError, KeyError, TypeError, AttributeError) as err:
-        raise ValueError(f"{path}: unreadable or not a demo run's pin ({err!r}); delete {out} to start over") from None
-    if old.get("format") != RUN_FORMAT:
-        raise ValueError(f"{path}: format {old.get('format')!r}, expected {RUN_FORMAT!r}: made by another version; "
-                         f"use another --out or delete {out}")
-    if old_profile == pinned:
-        return
-    if _adds_arms(old_profile, pinned):
-        atomic_write_json(path, wanted)
-        return
-    diff = differing_fields(old_profile, pinned)
-    raise ValueError(f"{out} was made with a different demo profile (differs in: {', '.join(diff)}); "
-                     f"use another --out or delete {out}")
-
-
-def _adds_arms(old: dict, pinned: dict) -> bool:
-    """Whether `pinned` is the `old` pinned profile with arms added after its own, each of those unchanged
-    and every other field the same."""
-    old_arms, arms = old.get("arms", []), pinned.get("arms", [])
-    rest = {k: v for k, v in old.items() if k != "arms"} == {k: v for k, v in pinned.items() if k != "arms"}
-    return rest and len(arms) > len(old_arms) and arms[: len(old_arms)] == old_arms
 
 
 class Demo:
@@ -306,7 +264,7 @@ class Demo:
     # ------------------------------------------------------------------ the run
     def run(self) -> dict:
         self.out.mkdir(parents=True, exist_ok=True)
-        _check_run_dir(self.out, self.p)
+        check_run_dir(self.out, self.p)
         torch.set_num_threads(self.p.train.num_threads)
         runner = StageRunner(self.out, self.plans(), log=self.log)
         world = runner.run("world", {"world": self.p.world}, self._world)

@@ -264,24 +264,24 @@ def test_run_configs_match_forward_passes():
 
 
 def test_run_dir_pins_the_profile(tmp_path):
-    from arforcing.demo.pipeline import _check_run_dir
+    from arforcing.demo.run_dir import check_run_dir
 
-    _check_run_dir(tmp_path, get_profile("quick"))
+    check_run_dir(tmp_path, get_profile("quick"))
     assert json.loads((tmp_path / "demo.json").read_text())["profile"]["train"]["lr"] == get_profile("quick").train.lr
-    _check_run_dir(tmp_path, get_profile("quick", seeds=3))  # more seeds extend a run
+    check_run_dir(tmp_path, get_profile("quick", seeds=3))  # more seeds extend a run
     with pytest.raises(ValueError, match=r"different demo profile \(differs in: train\.lr\); use another --out"):
-        _check_run_dir(tmp_path, get_profile("quick", ["train.lr=1.234e-4"]))
+        check_run_dir(tmp_path, get_profile("quick", ["train.lr=1.234e-4"]))
     # an arm added after the pinned ones extends the run, and is pinned from then on
     extended = tmp_path / "more.yaml"
     extended.write_text("base: quick\narms:\n  ar_L4: {overrides: [objective.name=ar_forcing, objective.len_traj_pred=4]}\n")
-    _check_run_dir(tmp_path, get_profile(extended))  # a profile file of another name
+    check_run_dir(tmp_path, get_profile(extended))  # a profile file of another name
     assert [a["name"] for a in json.loads((tmp_path / "demo.json").read_text())["profile"]["arms"]][-1] == "ar_L4"
-    _check_run_dir(tmp_path, get_profile(extended))
+    check_run_dir(tmp_path, get_profile(extended))
     # dropping it again, or changing a pinned arm, is refused
     with pytest.raises(ValueError, match="differs in: arms"):
-        _check_run_dir(tmp_path, get_profile("quick"))
+        check_run_dir(tmp_path, get_profile("quick"))
     with pytest.raises(ValueError, match="differs in: arms"):
-        _check_run_dir(tmp_path, get_profile(extended, ["arms.ar_L8.label=changed"]))
+        check_run_dir(tmp_path, get_profile(extended, ["arms.ar_L8.label=changed"]))
 
 
 def test_stage_markers_skip_and_invalidate(tmp_path):
