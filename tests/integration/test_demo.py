@@ -165,9 +165,12 @@ def test_profile_overrides_and_validation():
         get_profile("quick", ["arms.ar_L8.objective.len_trj=7"])
     with pytest.raises(ValueError, match="unknown demo profile"):
         get_profile("huge")
-    full = get_profile("full")
+    full, levers = get_profile("full"), get_profile("full_levers")
     core = {"parallel", "ar_L8", "ar_L8_sampler", "ar_L8_gt_context", "nwm_offsets"}
-    assert {a.name for a in full.arms_for_seed(0)} > {a.name for a in full.arms_for_seed(1)} == core
+    assert {a.name for a in full.arms_for_seed(0)} == {a.name for a in full.arms_for_seed(1)} == core
+    assert {a.name for a in levers.arms_for_seed(0)} > {a.name for a in levers.arms_for_seed(1)} == core
+    # full_levers extends a full run: full's arms first, unchanged
+    assert levers.arms[: len(full.arms)] == full.arms
 
 
 def test_shared_pretraining_and_planned_arms(tmp_path):
@@ -181,7 +184,7 @@ def test_shared_pretraining_and_planned_arms(tmp_path):
     assert pretrains == ["pretrain_s0"] and [demo.pretrain_of(s) for s in (0, 1, 2)] == ["pretrain_s0"] * 3
     assert {n for n, s, a in runs if a is not None and a.name == "parallel"} == {"parallel_s0", "parallel_s1",
                                                                                   "parallel_s2"}
-    own = Demo(tmp_path / "e", get_profile("full", ["shared_pretrain=false"]), progress=False)
+    own = Demo(tmp_path / "e", get_profile("full_levers"), progress=False)
     assert [n for n, _, a in own.run_names() if a is None] == ["pretrain_s0", "pretrain_s1", "pretrain_s2"]
     assert own.pretrain_of(2) == "pretrain_s2"
     # an arm forked from another arm trains after it, from its run of the same seed
@@ -204,7 +207,7 @@ def test_run_configs_match_forward_passes():
     """Every forked arm supervises the same frames per step and does the same model forwards in all."""
     from arforcing.demo.training import forward_passes, run_config
 
-    p = get_profile("full", ["train.trainer_overrides=[optim.grad_clip=2.5]"])
+    p = get_profile("full_levers", ["train.trainer_overrides=[optim.grad_clip=2.5]"])
     common = dict(seed=1, root=Path("/data"), latents=Path("/lat"), tokenizer_path="", latent_shape=(3, 32),
                   train_envs=["world_office"], init_path="/runs/pretrain_s1")
     pre = run_config(p, arm=None, **common)
@@ -240,9 +243,9 @@ def test_run_configs_match_forward_passes():
     assert (sf.init.path, sf.objective.teacher_init) == ("/runs/ode_L8_s1", "/runs/pretrain_s1")
     assert abs(sf.optim.warmup_steps - p.train.warmup_steps / p.train.fork_steps * sf.train.max_steps) <= 0.5
     with pytest.raises(ConfigError, match="budget generator_updates needs"):
-        get_profile("full", ["arms.ar_L8.budget=generator_updates"])
+        get_profile("full_levers", ["arms.ar_L8.budget=generator_updates"])
     with pytest.raises(ConfigError, match="init 'self_forcing_L8', expected pretrain, scratch or an earlier arm"):
-        get_profile("full", ["arms.ode_L8.init=self_forcing_L8"])
+        get_profile("full_levers", ["arms.ode_L8.init=self_forcing_L8"])
     ar = run_config(p, arm=p.arm("ar_L8"), **common)
     assert (ar.objective.name, ar.train.batch_size, ar.train.max_steps) == ("ar_forcing", frames // 8, p.train.fork_steps)
     capped = forward_passes(run_config(p, arm=p.arm("ar_L8_capped"), **common))

@@ -31,7 +31,7 @@ def _pinned(got, expected):
 
 def test_builtin_profiles_give_the_pinned_values():
     expected = json.loads(FIXTURE.read_text())
-    assert profile_names() == sorted(expected) == ["control", "full", "mini", "paper_regime", "quick", "self_forcing", "variants"]
+    assert profile_names() == sorted(expected) == ["control", "full", "full_levers", "mini", "paper_regime", "quick", "self_forcing", "variants"]
     for name in profile_names():
         got = _pinned(profile_dict(load_profile(name)), expected[name])
         diff = sorted(k for k in expected[name] if got[k] != expected[name][k])
@@ -114,7 +114,7 @@ def test_an_error_names_the_file_and_the_field(tmp_path, text, message):
 
 
 def test_unknown_names_and_missing_files():
-    with pytest.raises(ValueError, match="unknown demo profile 'huge'; expected one of control, full, mini, paper_regime, quick, self_forcing, variants"):
+    with pytest.raises(ValueError, match="unknown demo profile 'huge'; expected one of control, full, full_levers, mini, paper_regime, quick, self_forcing, variants"):
         get_profile("huge")
     with pytest.raises(FileNotFoundError, match="demo profile file not found"):
         get_profile("no/such/recipe.yaml")
