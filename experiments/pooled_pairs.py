@@ -12,6 +12,9 @@ from pathlib import Path
 
 from arforcing.demo.summary import EvalRun, build_summary
 
+if len(sys.argv) < 3 or sys.argv[1] in ("-h", "--help") or any("=" not in a for a in sys.argv[2:]):
+    print(__doc__)
+    sys.exit(0 if len(sys.argv) > 1 and sys.argv[1] in ("-h", "--help") else 2)
 out = sys.argv[1]
 pairs = [a.split("=", 1) for a in sys.argv[2:]]
 runs = []
