@@ -80,11 +80,14 @@ class Demo:
         if self.p.eval.eval_fork_point:
             names = [f"pretrain_s{s}" for s in self.pretrain_seeds()] + names
         core = [a.name for a in self.p.arms if a.role == "core"] + ["pretrained"]
+        variants = []
         for v in self.p.sampler_variants:
             seeds = self.seeds[:v.seeds] if v.seeds else self.seeds
-            names += [f"{run}@{v.name}_s{s}" for n in names if "@" not in n
-                      for run, s in [n.rsplit("_s", 1)] if int(s) in seeds and self._arm_of(n) in (v.arms or core)]
-        return names
+            for n in names:
+                run, seed = n.rsplit("_s", 1)
+                if int(seed) in seeds and self._arm_of(n) in (v.arms or core):
+                    variants.append(f"{run}@{v.name}_s{seed}")
+        return names + variants
 
     def _split(self, name: str):
         """An evaluation name -> (its run's name, its sampler variant or None)."""

@@ -7,12 +7,11 @@ the run (their stages are new).
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from arforcing.demo.profiles import DemoProfile, pinned_dict, section_digest
 from arforcing.utils.io import atomic_write_json
-from arforcing.utils.resume import differing_fields
+from arforcing.utils.resume import differing_fields, read_pin
 
 RUN_FORMAT = "arforcing.demo.run/1"
 
@@ -28,17 +27,14 @@ def check_run_dir(out: Path, p: DemoProfile) -> None:
     path = out / "demo.json"
     pinned = {k: v for k, v in pinned_dict(p).items() if k not in UNPINNED}
     wanted = {"format": RUN_FORMAT, "profile": pinned, "digest": section_digest(pinned)}
-    if not path.is_file():
+    old = read_pin(path)
+    if old is None:
         atomic_write_json(path, wanted)
         return
-    try:
-        old = json.loads(path.read_text())
-        old_profile = {k: v for k, v in old["profile"].items() if k not in UNPINNED}
-    except (ValueError, KeyError, TypeError, AttributeError) as err:
-        raise ValueError(f"{path}: unreadable or not a demo run's pin ({err!r}); delete {out} to start over") from None
-    if old.get("format") != RUN_FORMAT:
+    if old.get("format") != RUN_FORMAT or not isinstance(old.get("profile"), dict):
         raise ValueError(f"{path}: format {old.get('format')!r}, expected {RUN_FORMAT!r}: made by another version; "
                          f"use another --out or delete {out}")
+    old_profile = {k: v for k, v in old["profile"].items() if k not in UNPINNED}
     if old_profile == pinned:
         return
     if _adds_arms(old_profile, pinned):

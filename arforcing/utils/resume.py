@@ -46,14 +46,11 @@ def differing_fields(old: dict, new: dict, prefix: str = "") -> list[str]:
     return out
 
 
-def pin_fingerprint(path: Path, fingerprint: dict) -> list[str]:
-    """Pin `fingerprint` (a JSON object) in `path`: written atomically when the file is absent.
-    Returns the fields in which the one already pinned there differs ([] when it is the same)."""
+def read_pin(path: Path) -> dict | None:
+    """The JSON object pinned in `path`, or None when there is none yet (errors say how to start over)."""
     path = Path(path)
-    new = json.loads(json.dumps(fingerprint))  # what the file will hold: tuples as lists etc.
     if not path.is_file():
-        atomic_write_json(path, new)
-        return []
+        return None
     try:
         old = json.loads(path.read_text())
     except ValueError as err:
@@ -62,6 +59,17 @@ def pin_fingerprint(path: Path, fingerprint: dict) -> list[str]:
     if not isinstance(old, dict):
         raise ValueError(f"{path}: expected a JSON object (the run's fingerprint), found {type(old).__name__}; "
                          f"delete {path.parent} to start over")
+    return old
+
+
+def pin_fingerprint(path: Path, fingerprint: dict) -> list[str]:
+    """Pin `fingerprint` (a JSON object) in `path`: written atomically when the file is absent.
+    Returns the fields in which the one already pinned there differs ([] when it is the same)."""
+    new = json.loads(json.dumps(fingerprint))  # what the file will hold: tuples as lists etc.
+    old = read_pin(path)
+    if old is None:
+        atomic_write_json(Path(path), new)
+        return []
     return differing_fields(old, new)
 
 
